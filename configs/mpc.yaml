@@ -1,10 +1,12 @@
 # Robot, MPC and QP-solver settings (mpc_jax.mpc.MPCSetup). Units SI; legs FL, FR, RL, RR.
+# robot: the shipped Aliengo MJCF's single-rigid-body parameters (sim.robot.srb_params computes
+# them from any MJCF; the closed loop always does).
 robot:
-  mass: 24.6                       # kg
-  inertia: [0.35, 0.0, 0.0, 0.0, 0.95, 0.0, 0.0, 0.0, 1.05]   # kg m^2, base frame, about the CoM
-  hip_offsets: [[0.2399, 0.051, 0.0], [0.2399, -0.051, 0.0], [-0.2399, 0.051, 0.0], [-0.2399, -0.051, 0.0]]
+  mass: 24.638                     # kg
+  inertia: [0.2461, -0.0005, -0.0150, -0.0005, 0.9691, -0.0006, -0.0150, -0.0006, 1.0032]  # kg m^2
+  hip_offsets: [[0.2407, 0.0489, 0.0129], [0.2407, -0.0531, 0.0129], [-0.2391, 0.0489, 0.0129], [-0.2391, -0.0531, 0.0129]]
   foot_lateral_offset: 0.083       # m
-  standing_height: 0.35            # m
+  standing_height: 0.3244          # m, CoM
   gravity: 9.81
 
 mpc:

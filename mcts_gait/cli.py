@@ -1,4 +1,5 @@
-"""The ``mcts-gait`` command line: ``mcts-gait bench qp`` …"""
+"""The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``bench qp``, ``bench planner``.
+"""
 
 from __future__ import annotations
 
@@ -37,6 +38,20 @@ def _parser() -> argparse.ArgumentParser:
                          help="a: vanilla M=120, b: M=5, c: hybrid M=5 + MLP")
     planner.add_argument("--roots", nargs="+", default=["walking", "pushed"],
                          choices=["walking", "pushed"])
+    run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
+    run.add_argument("--config", metavar="YAML", help="run config (default: configs/demo.yaml)")
+    run.add_argument("--planner", choices=("mcts", "trot"), help="gait source (sim.gait)")
+    run.add_argument("--duration", type=float, help="simulated seconds (sim.duration)")
+    run.add_argument("--out", default=os.path.join("runs", "latest"),
+                     help="folder for metrics.json, figures and the video (default: runs/latest)")
+    run.add_argument("--video", action="store_true", help="render an MP4 off-screen")
+    run.add_argument("--viewer", action="store_true", help="open MuJoCo's interactive viewer")
+    run.add_argument("--seed", type=int, default=0, help="planner random seed")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="override one config key, e.g. --set sim.trot_frequency=2.0")
+    run.add_argument("--device", choices=("cpu", "gpu"), default=None,
+                     help="JAX platform (default: JAX's choice)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -58,6 +73,17 @@ def _select_device(device: str | None) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     _select_device(getattr(args, "device", None))
+    if getattr(args, "video", False) and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")      # before MuJoCo is imported
+    if args.command == "run":
+        from mcts_gait import run
+        from mpc_jax.config import ConfigError
+        from sim.robot import ModelError
+        try:
+            run.main(args)
+        except (ConfigError, ModelError) as err:
+            print(f"mcts-gait run: {err}", file=sys.stderr)
+            return 2
     if args.command == "bench" and args.benchmark == "qp":
         from mcts_gait import bench_qp
         bench_qp.main(args)

@@ -6,7 +6,8 @@ left out keep the schema's defaults (for a section: its default section, field b
 Loading is strict: an unknown or mistyped key, or a value of the wrong type, raises
 :class:`ConfigError` naming the key and the file. A file may start from another with
 ``extends: other.yaml`` (a path relative to the file); its keys then override the other file's,
-section by section.
+section by section. Single keys can be overridden from the command line with
+``section.key=value`` items (:func:`parse_overrides`; values read as YAML).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import difflib
 import os
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
 import yaml
@@ -28,9 +29,36 @@ class ConfigError(ValueError):
     """A configuration file or mapping does not match its schema."""
 
 
-def load_yaml(path: str | os.PathLike, schema: type[T]) -> T:
-    """Loads the YAML file at ``path`` into the frozen dataclass ``schema``."""
-    return from_dict(schema, read_yaml(path), source=str(path))
+def load_yaml(path: str | os.PathLike, schema: type[T],
+              overrides: Mapping[str, Any] | None = None) -> T:
+    """Loads the YAML file at ``path`` into the frozen dataclass ``schema``; ``overrides`` (a
+    nested mapping, see :func:`parse_overrides`) is merged over the file's keys."""
+    data, source = read_yaml(path), str(path)
+    if overrides:
+        data, source = _deep_merge(data, overrides), f"{path} (with overrides)"
+    return from_dict(schema, data, source=source)
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["sim.duration=60", "sim.push.force=0"]`` → ``{"sim": {"duration": 60, "push": ...}}``;
+    each value is read as YAML (numbers, booleans, lists)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ConfigError(f"override {item!r}: the value is not valid YAML: {err}") from err
+        *sections, name = key.strip().split(".")
+        node = out
+        for section in sections:
+            node = node.setdefault(section, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} conflicts with another override")
+        node[name] = value
+    return out
 
 
 def read_yaml(path: str | os.PathLike) -> dict[str, Any]:
@@ -105,7 +133,10 @@ def _build(schema: type, data: Any, source: str, prefix: str, default: Any = Non
     base = schema() if default is None else default
     values = {name: _convert(hints[name], data[name], source, f"{prefix}{name}",
                              getattr(base, name)) for name in fields if name in data}
-    return dataclasses.replace(base, **values)
+    try:
+        return dataclasses.replace(base, **values)
+    except ValueError as err:                      # a schema's own check (__post_init__)
+        raise ConfigError(f"{source}: '{where}': {err}") from err
 
 
 def _convert(hint: Any, value: Any, source: str, key: str, default: Any = None):

@@ -23,8 +23,9 @@ class Command(NamedTuple):
 
     @classmethod
     def create(cls, forward: float = 0.0, lateral: float = 0.0, yaw_rate: float = 0.0,
-               height: float = 0.35) -> Command:
-        return cls(jnp.array([forward, lateral]), jnp.asarray(yaw_rate), jnp.asarray(height))
+               height: float = 0.35, dtype=jnp.float32) -> Command:
+        return cls(jnp.array([forward, lateral], dtype), jnp.asarray(yaw_rate, dtype),
+                   jnp.asarray(height, dtype))
 
 
 def heading_rotation(yaw: jax.Array) -> jax.Array:

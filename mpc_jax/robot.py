@@ -1,8 +1,9 @@
 """Robot parameters used by the MPC and the controller.
 
 The source of these numbers is replaceable: :class:`RobotParams` can be read from a YAML section
-(``configs/*.yaml``, section ``robot``) or computed from a MuJoCo model (``sim.robot``), which
-fills the same fields from the loaded MJCF.
+(``configs/*.yaml``, section ``robot``) or computed from a MuJoCo model (``sim.robot.srb_params``),
+which fills the same fields from the loaded MJCF. The defaults are those computed from the shipped
+Aliengo MJCF at its standing pose (a test keeps them in step).
 """
 
 from __future__ import annotations
@@ -31,13 +32,14 @@ class RobotParams:
       gravity: gravitational acceleration [m/s²].
     """
 
-    mass: float = 24.6
-    inertia: tuple[float, ...] = (0.35, 0.0, 0.0, 0.0, 0.95, 0.0, 0.0, 0.0, 1.05)
+    mass: float = 24.638
+    inertia: tuple[float, ...] = (0.2461, -0.0005, -0.0150, -0.0005, 0.9691, -0.0006, -0.0150,
+                                  -0.0006, 1.0032)
     hip_offsets: tuple[tuple[float, float, float], ...] = (
-        (0.2399, 0.051, 0.0), (0.2399, -0.051, 0.0), (-0.2399, 0.051, 0.0),
-        (-0.2399, -0.051, 0.0))
+        (0.2407, 0.0489, 0.0129), (0.2407, -0.0531, 0.0129), (-0.2391, 0.0489, 0.0129),
+        (-0.2391, -0.0531, 0.0129))
     foot_lateral_offset: float = 0.083
-    standing_height: float = 0.35
+    standing_height: float = 0.3244
     gravity: float = GRAVITY
 
     def __post_init__(self):

@@ -1,5 +1,7 @@
 """The SRB model: kinematics, equilibrium, and its linear discrete model against integration."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,11 +53,14 @@ def test_euler_rates_reproduce_body_angular_velocity():
 
 
 def test_standing_robot_with_quarter_weight_per_foot_is_an_equilibrium():
+    # Quarter weight per foot balances only a robot whose feet are symmetric about the CoM.
+    robot = dataclasses.replace(ROBOT, hip_offsets=tuple(
+        (sx * 0.24, sy * 0.05, 0.0) for sx in (1, -1) for sy in (1, -1)))
     with jax.enable_x64(True):
-        body = srb.RigidBody.from_robot(ROBOT)
-        state = jnp.zeros(12).at[2].set(ROBOT.standing_height).at[8].set(0.3)
-        feet = footholds.nominal_feet(state, ROBOT)
-        forces = jnp.tile(jnp.array([0.0, 0.0, ROBOT.mass * ROBOT.gravity / 4]), (4, 1))
+        body = srb.RigidBody.from_robot(robot)
+        state = jnp.zeros(12).at[2].set(robot.standing_height).at[8].set(0.3)
+        feet = footholds.nominal_feet(state, robot)
+        forces = jnp.tile(jnp.array([0.0, 0.0, robot.mass * robot.gravity / 4]), (4, 1))
         rate = srb.dynamics(state, forces, feet, jnp.ones(4), body)
         np.testing.assert_allclose(rate, np.zeros(12), atol=1e-12)
         A, B, c = srb.linearize(state, forces, feet, body)

@@ -1,0 +1,285 @@
+"""The closed loop in C MuJoCo at 1 kHz: measure, plan (12.5 Hz), MPC (250 Hz), leg control.
+
+``Simulation(config).run()`` returns a :class:`Log` of the run; ``sim.metrics`` turns it into
+the figures of ``metrics.json``. Gait sources: a periodic trot, or the MCTS planner replanning
+from the executed contact state and timers. A plan that fails (status failed, or non-finite
+values) is replaced by the last valid plan, or a trot when there is none, and counted as a
+fallback; a plan slower than the budget is counted as a timeout (with ``sim.realtime`` the budget
+is enforced by ``plan_with_budget`` instead, at the price of reproducibility).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mcts_jax import search
+from mpc_jax.mpc import MPCSetup
+from mpc_jax.reference import Command
+from sim import controller, robot
+from sim.config import RunConfig
+from sim.terrain import Terrain
+
+
+class Log(NamedTuple):
+    """Per physics step records of a run (numpy arrays, T steps) and per event lists."""
+
+    time: np.ndarray               # [T]
+    com: np.ndarray                # [T, 3]
+    velocity: np.ndarray           # [T, 3] CoM velocity (world)
+    euler: np.ndarray              # [T, 3]
+    contact: np.ndarray            # [T, 4] executed contact (stance)
+    touching: np.ndarray           # [T, 4] feet touching the ground in the physics
+    command: np.ndarray            # [T, 3] commanded forward, lateral, yaw rate
+    pushing: np.ndarray            # [T] bool, a push is applied
+    mpc_cost: np.ndarray           # [K] tracking cost P̃ of each MPC solve
+    mpc_status: np.ndarray         # [K] solver status of each MPC solve
+    push_times: list               # start time of each push [s]
+    plan_times: list               # wall time of each plan [s]
+    plan_expansions: list
+    plan_status: list
+    fallbacks: int
+    timeouts: int
+    fell: bool
+    fall_time: float | None
+    seconds: float                 # wall time of the run
+
+
+def _euler(quat: np.ndarray) -> np.ndarray:
+    w, x, y, z = quat
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+class Simulation:
+    """One robot in C MuJoCo under the controller and a gait source (see the module doc)."""
+
+    def __init__(self, config: RunConfig, seed: int = 0):
+        self.config = config
+        self.seed = seed
+        spec = robot.load_spec(config.model or None)
+        self.terrain = Terrain(config.terrain)
+        self.terrain.add_to(spec)
+        spec.option.timestep = config.sim.timestep
+        self.model = spec.compile()
+        self.index = robot.index(self.model)
+        params = robot.srb_params(self.model, self.index)
+        self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
+        if config.sim.gait == "mcts":
+            config.planner.check_mpc(self.setup)
+        self.data = mujoco.MjData(self.model)
+        self._jacobian = np.zeros((3, self.model.nv))
+        self._limits = jnp.asarray(self.index.torque_limits)
+        self._build_functions()
+
+    def _build_functions(self):
+        setup, cfg = self.setup, self.config.controller
+        dt = self.config.sim.timestep
+
+        @jax.jit
+        def control(state, measurement, gait, command):
+            state = controller.update_phase(state, gait, measurement, dt)
+            return state, controller.leg_torques(state, measurement, gait, command, setup, cfg,
+                                                 self._limits)
+
+        @jax.jit
+        def control_with_mpc(state, measurement, gait, command):
+            state = controller.update_phase(state, gait, measurement, dt)
+            state = controller.mpc_step(state, measurement, gait, command, setup)
+            return state, controller.leg_torques(state, measurement, gait, command, setup, cfg,
+                                                 self._limits)
+
+        @jax.jit
+        def progress(state, gait, now):
+            landing = controller.touchdown_time(gait, now, state, cfg)
+            duration = jnp.maximum(landing - state.liftoff_time, gait.step)
+            return jnp.where(state.phase.contact, -1.0, (now - state.liftoff_time) / duration)
+
+        self._control, self._control_with_mpc, self._progress = control, control_with_mpc, \
+            progress
+        self._problem = jax.jit(functools.partial(controller.mpc_problem, setup=setup))
+
+    # -- the physics side -------------------------------------------------------------------
+
+    def reset(self) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        ground = self.terrain.height(0.0, 0.0)
+        self.data.qpos[:] = robot.standing_qpos(self.model, self.index, ground)
+        mujoco.mj_forward(self.model, self.data)
+
+    def measure(self) -> controller.Measurement:
+        """The controller's view of ``self.data`` (after ``mj_step1``)."""
+        m, d, idx = self.model, self.data, self.index
+        mujoco.mj_subtreeVel(m, d)
+        base = idx.base_body
+        euler = _euler(d.xquat[base])
+        omega = d.qvel[m.jnt_dofadr[m.body_jntadr[base]] + 3:][:3]
+        com = d.subtree_com[base]
+        state = np.concatenate([com, d.subtree_linvel[base], euler, omega])
+        jacobians = np.zeros((4, 3, 3))
+        velocities = np.zeros((4, 3))
+        for leg in range(4):
+            mujoco.mj_jacBody(m, d, self._jacobian, None, idx.foot_bodies[leg])
+            jacobians[leg] = self._jacobian[:, idx.dof_joints[leg]]
+            velocities[leg] = self._jacobian @ d.qvel
+        return controller.Measurement(
+            time=np.float32(d.time), state=state.astype(np.float32),
+            feet=d.xpos[idx.foot_bodies].astype(np.float32),
+            feet_velocity=velocities.astype(np.float32), jacobians=jacobians.astype(np.float32),
+            bias=d.qfrc_bias[idx.dof_joints].astype(np.float32),
+            ground=np.float32(self.terrain.height(com[0], com[1])))
+
+    def touching(self) -> np.ndarray:
+        """[4] bool: which feet touch anything in the physics now."""
+        contacts = self.data.contact
+        geoms = np.concatenate([contacts.geom1[:self.data.ncon], contacts.geom2[:self.data.ncon]])
+        return np.isin(self.index.foot_geoms, geoms)
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def run(self, progress_bar: bool = False, on_step=None) -> Log:
+        """Simulates ``sim.duration`` seconds; ``on_step(sim)`` is called after each step."""
+        cfg = self.config.sim
+        self.reset()
+        state = controller.init_state(self.setup)
+        stand = controller.make_gait(0.0, self.setup.mpc.dt, jnp.ones((1, 4), bool))
+        gait, plan_gait = stand, None
+        steps = int(round(cfg.duration / cfg.timestep))
+        records = {k: [] for k in ("time", "com", "velocity", "euler", "contact", "touching",
+                                   "command", "pushing")}
+        mpc_cost, mpc_status = [], []
+        push_times, plan_times, plan_expansions, plan_status = [], [], [], []
+        fallbacks = timeouts = 0
+        fell, fall_time = False, None
+        push_end = -1.0
+        next_push = cfg.settle_time + cfg.push.interval
+        key = jax.random.key(self.seed)
+        bar = None
+        if progress_bar:
+            from tqdm import tqdm
+            bar = tqdm(total=steps, unit="step", desc=f"{cfg.gait} {cfg.duration:g} s")
+        base = self.index.base_body
+        height = self.setup.robot.standing_height
+        commands = {False: ((0.0, 0.0, 0.0), Command.create(height=height)),
+                    True: ((cfg.forward, cfg.lateral, cfg.yaw_rate),
+                           Command.create(cfg.forward, cfg.lateral, cfg.yaw_rate, height))}
+        start_wall = time.perf_counter()
+        for step in range(steps):
+            mujoco.mj_step1(self.model, self.data)
+            now = float(self.data.time)
+            walking = now >= cfg.settle_time
+            command_values, command = commands[walking]
+            measurement = self.measure()
+            if walking and cfg.gait == "trot" and step % cfg.mpc_every == 0:
+                gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty, self.setup.mpc.dt)
+            if walking and cfg.gait == "mcts" and step % cfg.plan_every == 0:
+                key, sub = jax.random.split(key)
+                gait, plan_gait, failed, seconds, result = self._replan(
+                    sub, state, measurement, command, plan_gait, now)
+                fallbacks += failed
+                timeouts += seconds > cfg.plan_budget
+                plan_times.append(seconds)
+                plan_expansions.append(int(result.expansions))
+                plan_status.append(int(result.status))
+            if step % cfg.mpc_every == 0:
+                state, torques = self._control_with_mpc(state, measurement, gait, command)
+                mpc_cost.append(float(state.mpc_cost))
+                mpc_status.append(int(state.mpc_status))
+            else:
+                state, torques = self._control(state, measurement, gait, command)
+            self.data.ctrl[self.index.actuators.reshape(-1)] = np.asarray(torques).reshape(-1)
+            # Pushes: after each interval, once the first swinging foot reaches the phase.
+            self.data.xfrc_applied[base] = 0.0
+            if cfg.push.force and walking and now >= next_push and push_end < now:
+                swing = np.asarray(self._progress(state, gait, jnp.asarray(now, jnp.float32)))
+                if np.any(swing >= cfg.push.swing_phase):
+                    push_times.append(now)
+                    push_end = now + cfg.push.duration
+                    next_push = now + cfg.push.interval
+            pushing = now < push_end
+            if pushing:
+                self.data.xfrc_applied[base, 1] = cfg.push.force
+            mujoco.mj_step2(self.model, self.data)
+            records["time"].append(now)
+            records["com"].append(measurement.state[0:3])
+            records["velocity"].append(measurement.state[3:6])
+            records["euler"].append(measurement.state[6:9])
+            records["contact"].append(np.asarray(state.phase.contact))
+            records["touching"].append(self.touching())
+            records["command"].append(command_values)
+            records["pushing"].append(pushing)
+            if bar is not None and step % 50 == 0:
+                bar.update(50)
+            if on_step is not None:
+                on_step(self)
+            clearance = measurement.state[2] - measurement.ground
+            if clearance < cfg.fall_height or np.any(np.abs(measurement.state[6:8]) > 1.0):
+                fell, fall_time = True, now
+                break
+        if bar is not None:
+            bar.close()
+        arrays = {k: np.asarray(v) for k, v in records.items()}
+        return Log(**arrays, mpc_cost=np.asarray(mpc_cost), mpc_status=np.asarray(mpc_status),
+                   push_times=push_times, plan_times=plan_times,
+                   plan_expansions=plan_expansions, plan_status=plan_status,
+                   fallbacks=fallbacks, timeouts=timeouts, fell=fell, fall_time=fall_time,
+                   seconds=time.perf_counter() - start_wall)
+
+    def _replan(self, key, state, measurement, command, last_gait, now):
+        """One plan from the executed contact state; returns (gait, plan gait, failed, seconds,
+        result)."""
+        cfg, planner = self.config.sim, self.config.planner
+        root = search.Root(self._problem(state, measurement, command), state.phase)
+        start = time.perf_counter()
+        if cfg.realtime:
+            result = search.plan_with_budget(key, root, config=planner, setup=self.setup,
+                                             budget=cfg.plan_budget)
+        else:
+            result = search.plan(key, root, config=planner, setup=self.setup)
+        result = jax.block_until_ready(result)
+        seconds = time.perf_counter() - start
+        failed = int(result.status) == search.Status.FAILED or not bool(
+            np.isfinite(np.asarray(result.cost)))
+        if not failed:
+            gait = controller.make_gait(now, planner.tree_dt, result.sequence)
+            return gait, gait, False, seconds, result
+        if last_gait is not None:
+            return last_gait, last_gait, True, seconds, result
+        fallback = controller.trot(now, cfg.trot_frequency, cfg.trot_duty, self.setup.mpc.dt)
+        return fallback, None, True, seconds, result
+
+    def warm_up(self) -> float:
+        """Compiles the jitted functions (and the planner) once; returns the seconds it took."""
+        start = time.perf_counter()
+        self.reset()
+        mujoco.mj_step1(self.model, self.data)
+        state = controller.init_state(self.setup)
+        measurement = self.measure()
+        command = Command.create(0.3, height=self.setup.robot.standing_height)
+        gait = controller.trot(0.0, 1.4, 0.6, self.setup.mpc.dt)
+        jax.block_until_ready(self._control_with_mpc(state, measurement, gait, command))
+        jax.block_until_ready(self._control(state, measurement, gait, command))
+        jax.block_until_ready(self._progress(state, gait, jnp.asarray(0.0, jnp.float32)))
+        if self.config.sim.gait == "mcts":
+            self._replan(jax.random.key(0), state, measurement, command, None, 0.0)
+            if self.config.sim.realtime:
+                root = search.Root(self._problem(state, measurement, command), state.phase)
+                search.plan_with_budget(jax.random.key(0), root, config=self.config.planner,
+                                        setup=self.setup, budget=1e3)
+        return time.perf_counter() - start
+
+
+def run(config: RunConfig, seed: int = 0, progress_bar: bool = False) -> tuple[Log, float]:
+    """Builds, compiles and runs a simulation; returns the log and the compile seconds."""
+    simulation = Simulation(config, seed)
+    compile_seconds = simulation.warm_up()
+    return simulation.run(progress_bar=progress_bar), compile_seconds
+
