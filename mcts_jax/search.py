@@ -397,10 +397,12 @@ def plan_with_budget(key: jax.Array, root: Root, value_params: Any = None, *,
                      chunk: int = 1, value_only_after: float = 0.5) -> PlanResult:
     """``plan`` under a wall-clock budget [s], as the control loop runs it.
 
-    The search runs in jitted chunks of ``chunk`` expansions; a chunk starts only if the last one
-    would still fit in the budget. With a value function, once ``value_only_after`` of the budget
-    is spent, new nodes are scored by the value function alone (no rollouts, as the paper's hybrid
-    planner does when its time runs short), so the search can still reach the horizon. Stops with
+    The search runs in jitted chunks of ``chunk`` expansions; a chunk starts only if the longest
+    chunk of its phase so far would still fit in the budget (an expansion's cost depends on how
+    many children it scores, so the last one is a poor predictor). With a value function, once
+    ``value_only_after`` of the budget is spent, new nodes are scored by the value function alone
+    (no rollouts, as the paper's hybrid planner does when its time runs short), so the search can
+    still reach the horizon. Stops with
     status CAPPED when the budget ends first.
 
     The first call of each phase compiles (seconds): before the control loop starts, call it
@@ -414,14 +416,14 @@ def plan_with_budget(key: jax.Array, root: Root, value_params: Any = None, *,
         phases.append((dataclasses.replace(config, rollouts=0), budget))
     steps = jnp.asarray(chunk, jnp.int32)
     for phase_config, until in phases:
-        last = 0.0
+        longest = 0.0
         while int(search.status) == Status.RUNNING and int(search.expansions) < \
                 config.max_expansions:
             now = time.perf_counter() - start
-            if now + last > until:
+            if now + longest > until:
                 break
             search = _search_jit(search, root, value_params, steps, config=phase_config,
                                  setup=setup, value_fn=value_fn)
             jax.block_until_ready(search.status)
-            last = time.perf_counter() - start - now
+            longest = max(longest, time.perf_counter() - start - now)
     return _result_jit(search, config=config, setup=setup)
