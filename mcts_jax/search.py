@@ -402,8 +402,7 @@ def plan_with_budget(key: jax.Array, root: Root, value_params: Any = None, *,
     many children it scores, so the last one is a poor predictor). With a value function, once
     ``value_only_after`` of the budget is spent, new nodes are scored by the value function alone
     (no rollouts, as the paper's hybrid planner does when its time runs short), so the search can
-    still reach the horizon. Stops with
-    status CAPPED when the budget ends first.
+    still reach the horizon. Stops with status CAPPED when the budget ends first.
 
     The first call of each phase compiles (seconds): before the control loop starts, call it
     once with a large budget and ``value_only_after=0`` and once with ``value_only_after=1``.
