@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from mcts_gait.bench_qp import walking_root
+from mcts_gait.bench_qp import median_time, walking_root
 from mcts_jax import contact, search, simulate, value
 from mpc_jax.mpc import MPCSetup, load_setup
 from train.model import ValueNetwork, value_function
@@ -45,13 +45,7 @@ def _rollout_seconds(root: search.Root, config: search.PlannerConfig, setup: MPC
     fn = jax.jit(lambda r, s: simulate.rollout_costs(
         r.problem, r.timers, s, jnp.ones(batch), setup, config.tree_dt, config.swing_weight,
         config.reference_swing_time, solver).total)
-    jax.block_until_ready(fn(root, sequences))
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(root, sequences))
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+    return median_time(fn, root, sequences, repeats=repeats)
 
 
 def _value_seconds(value_fn, params, features: int, repeats: int) -> float:

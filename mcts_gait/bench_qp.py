@@ -57,7 +57,8 @@ def rollout_schedules(key, timers, count: int, setup: MPCSetup,
     return contact.to_schedule(sequences, TREE_DT, setup.mpc.dt)
 
 
-def _median_time(fn, *args, repeats: int) -> float:
+def median_time(fn, *args, repeats: int) -> float:
+    """Median wall time [s] of ``fn(*args)`` over ``repeats`` calls, after one warm-up call."""
     jax.block_until_ready(fn(*args))
     times = []
     for _ in range(repeats):
@@ -142,8 +143,8 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         key = jax.random.key(seed + batch)
         schedules = rollout_schedules(key, timers, batch, setup)
         qps = build(problem, schedules)
-        build_time = _median_time(build, problem, schedules, repeats=repeats)
-        solve_time = _median_time(solve, qps, repeats=repeats)
+        build_time = median_time(build, problem, schedules, repeats=repeats)
+        solve_time = median_time(solve, qps, repeats=repeats)
         solution = solve(qps)
         costs = np.asarray(qps.cost(solution.x))
         count = min(batch, osqp_count)

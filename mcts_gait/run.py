@@ -6,7 +6,6 @@ aside, unless ``sim.realtime`` lets the clock cut plans short.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 
@@ -50,7 +49,7 @@ def main(args) -> dict:
     figures_written = figures.write_figures(log, args.out, config.sim.timestep)
     result = metrics.metrics(log, config)
     result.update(seed=args.seed, compile_seconds=compile_seconds,
-                  config=to_dict(dataclasses.replace(config)))
+                  config=to_dict(config))
     path = os.path.join(args.out, "metrics.json")
     with open(path, "w") as f:
         json.dump(result, f, indent=2)

@@ -162,10 +162,15 @@ def mpc_schedule(gait: Gait, time: jax.Array, setup: MPCSetup) -> jax.Array:
 def mpc_problem(state: ControllerState, measurement: Measurement, command: reference.Command,
                 setup: MPCSetup) -> condensed.Problem:
     """The MPC problem of now: reference from the command (height over the ground)."""
-    command = command._replace(height=command.height + measurement.ground)
-    ref = reference.reference_trajectory(measurement.state, command, setup.mpc.horizon,
-                                         setup.mpc.dt)
+    ref = _reference(measurement, command, setup.mpc.horizon, setup.mpc.dt)
     return condensed.Problem(measurement.state, ref, state.phase.contact, measurement.feet)
+
+
+def _reference(measurement: Measurement, command: reference.Command, horizon: int,
+               dt: float) -> jax.Array:
+    """[horizon, 12] the command's reference, its height taken over the ground under the robot."""
+    command = command._replace(height=command.height + measurement.ground)
+    return reference.reference_trajectory(measurement.state, command, horizon, dt)
 
 
 def mpc_step(state: ControllerState, measurement: Measurement, gait: Gait,
@@ -190,6 +195,15 @@ def touchdown_time(gait: Gait, time: jax.Array, state: ControllerState,
     found = jnp.any(ahead, axis=0)
     nominal = state.liftoff_time + config.nominal_swing_time
     return jnp.where(found, starts[first], jnp.maximum(nominal, time + gait.step))
+
+
+def swing_progress(gait: Gait, time: jax.Array, state: ControllerState,
+                   config: ControllerConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per leg [4]: the fraction of its swing covered at ``time`` (from liftoff to the planned
+    touchdown), the swing's duration [s] and the touchdown time [s]. Meaningful for swing legs."""
+    landing = touchdown_time(gait, time, state, config)
+    duration = jnp.maximum(landing - state.liftoff_time, gait.step)
+    return (time - state.liftoff_time) / duration, duration, landing
 
 
 def swing_trajectory(start: jax.Array, end: jax.Array, progress: jax.Array, duration: jax.Array,
@@ -217,15 +231,12 @@ def leg_torques(state: ControllerState, measurement: Measurement, gait: Gait,
     """[4, 3] joint torques: −Jᵀf for stance legs, swing PD + bias for swing legs, clipped."""
     stance = state.phase.contact
     stance_torque = -jnp.einsum("lij,li->lj", measurement.jacobians, state.forces)
-    landing = touchdown_time(gait, measurement.time, state, config)
-    duration = jnp.maximum(landing - state.liftoff_time, gait.step)
-    progress = (measurement.time - state.liftoff_time) / duration
+    progress, duration, landing = swing_progress(gait, measurement.time, state, config)
     # Footholds for the predicted touchdown: the reference pose at that time.
-    command = command._replace(height=command.height + measurement.ground)
+    now = _reference(measurement, command, 1, 1.0)[0]
 
     def target(lead_time):
-        ref = reference.reference_trajectory(measurement.state, command, 1, 1.0)
-        ahead = ref[0].at[0:3].add(ref[0, 3:6] * lead_time)
+        ahead = now.at[0:3].add(now[3:6] * lead_time)
         ahead = ahead.at[8].add(command.yaw_rate * lead_time)
         return footholds.foothold(ahead, measurement.state[3:6], setup.robot,
                                   setup.mpc.foothold, measurement.ground)

@@ -15,6 +15,14 @@ from sim.loop import Log
 LEGS = ("FL", "FR", "RL", "RR")
 
 
+def _pyplot():
+    """matplotlib's pyplot on the non-interactive Agg backend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
 def _intervals(flags: np.ndarray, time: np.ndarray, dt: float) -> list[tuple[float, float]]:
     """(start, duration) of each run of True in ``flags``."""
     edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
@@ -31,10 +39,7 @@ def _pushes(ax, log: Log, dt: float) -> None:
 def gait_diagram(log: Log, path: str, dt: float, window: tuple[float, float] | None = None) -> str:
     """Stance bars per leg over time (executed contact plan; touching feet as thin bars),
     pushes shaded red; writes ``path`` (PNG) and returns it."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(10, 2.6))
     for leg in range(4):
         row = 3 - leg
@@ -56,10 +61,7 @@ def gait_diagram(log: Log, path: str, dt: float, window: tuple[float, float] | N
 
 def velocities(log: Log, path: str, dt: float) -> str:
     """Base (CoM) forward and lateral velocity and yaw against the command; writes ``path``."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(10, 4.5), sharex=True)
     for ax, i, name in zip(axes, (0, 1), ("forward $v_x$", "lateral $v_y$"), strict=True):
         ax.plot(log.time, log.velocity[:, i], lw=0.8, label="measured")

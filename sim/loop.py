@@ -84,27 +84,20 @@ class Simulation:
         setup, cfg = self.setup, self.config.controller
         dt = self.config.sim.timestep
 
-        @jax.jit
-        def control(state, measurement, gait, command):
+        @functools.partial(jax.jit, static_argnames="with_mpc")
+        def control(state, measurement, gait, command, with_mpc):
             state = controller.update_phase(state, gait, measurement, dt)
-            return state, controller.leg_torques(state, measurement, gait, command, setup, cfg,
-                                                 self._limits)
-
-        @jax.jit
-        def control_with_mpc(state, measurement, gait, command):
-            state = controller.update_phase(state, gait, measurement, dt)
-            state = controller.mpc_step(state, measurement, gait, command, setup)
+            if with_mpc:
+                state = controller.mpc_step(state, measurement, gait, command, setup)
             return state, controller.leg_torques(state, measurement, gait, command, setup, cfg,
                                                  self._limits)
 
         @jax.jit
         def progress(state, gait, now):
-            landing = controller.touchdown_time(gait, now, state, cfg)
-            duration = jnp.maximum(landing - state.liftoff_time, gait.step)
-            return jnp.where(state.phase.contact, -1.0, (now - state.liftoff_time) / duration)
+            fraction = controller.swing_progress(gait, now, state, cfg)[0]
+            return jnp.where(state.phase.contact, -1.0, fraction)
 
-        self._control, self._control_with_mpc, self._progress = control, control_with_mpc, \
-            progress
+        self._control, self._progress = control, progress
         self._problem = jax.jit(functools.partial(controller.mpc_problem, setup=setup))
 
     # -- the physics side -------------------------------------------------------------------
@@ -189,12 +182,11 @@ class Simulation:
                 plan_times.append(seconds)
                 plan_expansions.append(int(result.expansions))
                 plan_status.append(int(result.status))
-            if step % cfg.mpc_every == 0:
-                state, torques = self._control_with_mpc(state, measurement, gait, command)
+            with_mpc = step % cfg.mpc_every == 0
+            state, torques = self._control(state, measurement, gait, command, with_mpc=with_mpc)
+            if with_mpc:
                 mpc_cost.append(float(state.mpc_cost))
                 mpc_status.append(int(state.mpc_status))
-            else:
-                state, torques = self._control(state, measurement, gait, command)
             self.data.ctrl[self.index.actuators.reshape(-1)] = np.asarray(torques).reshape(-1)
             # Pushes: after each interval, once the first swinging foot reaches the phase.
             self.data.xfrc_applied[base] = 0.0
@@ -265,8 +257,9 @@ class Simulation:
         measurement = self.measure()
         command = Command.create(0.3, height=self.setup.robot.standing_height)
         gait = controller.trot(0.0, 1.4, 0.6, self.setup.mpc.dt)
-        jax.block_until_ready(self._control_with_mpc(state, measurement, gait, command))
-        jax.block_until_ready(self._control(state, measurement, gait, command))
+        for with_mpc in (True, False):
+            jax.block_until_ready(self._control(state, measurement, gait, command,
+                                                with_mpc=with_mpc))
         jax.block_until_ready(self._progress(state, gait, jnp.asarray(0.0, jnp.float32)))
         if self.config.sim.gait == "mcts":
             self._replan(jax.random.key(0), state, measurement, command, None, 0.0)

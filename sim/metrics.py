@@ -64,7 +64,7 @@ def metrics(log: Log, config: RunConfig) -> dict:
                              log.com[:, 2:3] - _standing(config, log),
                              log.velocity - reference_velocity,
                              log.euler[:, :2], np.zeros((len(log.time), 1))])
-    error_cost = (error**2 @ weights) if walking.any() else np.zeros(1)
+    error_cost = error**2 @ weights
     responses = push_responses(log, config)
     recoveries = [r["recovery_time"] for r in responses if r["recovery_time"] is not None]
     plan_ms = 1e3 * np.asarray(log.plan_times) if log.plan_times else np.zeros(0)

@@ -7,6 +7,7 @@ import os
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -82,7 +83,6 @@ def test_controller_under_vmap_matches_one_robot_at_a_time(trot_run):
     setup, cfg = simulation.setup, simulation.config.controller
     limits = jnp.asarray(simulation.index.torque_limits)
     simulation.reset()
-    import mujoco
     mujoco.mj_step1(simulation.model, simulation.data)
     first = simulation.measure()
     second = first._replace(time=first.time + np.float32(0.37),
