@@ -21,7 +21,7 @@ from flax import nnx
 
 from mcts_gait.bench_qp import median_time, walking_root
 from mcts_jax import contact, search, simulate, value
-from mpc_jax.mpc import MPCSetup, load_setup
+from mpc_jax.mpc import MPCSetup
 from train.model import ValueNetwork, value_function
 
 PUSH_VELOCITY = 0.6
@@ -159,7 +159,7 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
 
 
 def main(args) -> None:
-    setup = MPCSetup() if args.config is None else load_setup(args.config)
+    setup = MPCSetup() if args.setup is None else args.setup
     report = run(repeats=args.repeats, budget=args.budget, setup=setup,
                  which=tuple(args.cases), roots=tuple(args.roots))
     if args.json:

@@ -21,7 +21,7 @@ import numpy as np
 
 from mcts_jax import contact
 from mpc_jax import admm, condensed, footholds, reference
-from mpc_jax.mpc import MPCSetup, load_setup, solve_mpc
+from mpc_jax.mpc import MPCSetup, solve_mpc
 from mpc_jax.reference_solvers import OSQPSolver
 
 TREE_DT = 0.08
@@ -186,7 +186,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
 
 
 def main(args) -> None:
-    setup = MPCSetup() if args.config is None else load_setup(args.config)
+    setup = MPCSetup() if args.setup is None else args.setup
     report = run(batch_sizes=tuple(args.batch), repeats=args.repeats, setup=setup,
                  osqp_count=args.osqp_count, exact_count=args.exact_count)
     if args.json:

@@ -1,56 +1,121 @@
-"""The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``bench qp``, ``bench planner``.
+"""The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``bench qp``, ``bench planner``,
+``bench soak``.
+
+Everything a user passes is checked before JAX compiles anything: a bad value ends the command
+with one line on stderr and exit code 2. Ctrl-C ends it with one line and exit code 130: at once
+while JAX compiles (XLA cannot be interrupted from Python, and unwinding through it crashed),
+and after writing what it has while a run simulates.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
+import socket
 import sys
+import threading
+from contextlib import contextmanager
+
+from mcts_gait import __version__, config_path, shipped_configs
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    """A bad input, reported as one line with exit code 2."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text) if text.lstrip("-").isdigit() else None
+    if value is None or value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", choices=("cpu", "gpu"), default=None,
+                        help="JAX platform (default: JAX's choice)")
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mcts-gait", description=__doc__)
+    parser = argparse.ArgumentParser(prog="mcts-gait", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"mcts-gait {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
     bench = commands.add_parser("bench", help="benchmarks that print figures (and write JSON)")
     which = bench.add_subparsers(dest="benchmark", required=True)
     qp = which.add_parser("qp", help="batched MPC QP solver against OSQP")
-    qp.add_argument("--device", choices=("cpu", "gpu"), default=None,
-                    help="JAX platform (default: JAX's choice)")
+    _device_argument(qp)
     qp.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     qp.add_argument("--config", metavar="YAML", help="robot/mpc/solver config (default: built-in)")
-    qp.add_argument("--batch", type=int, nargs="+", default=[1, 120, 1920, 7680],
+    qp.add_argument("--batch", type=_positive_int, nargs="+", default=[1, 120, 1920, 7680],
                     help="batch sizes (default: 1 120 1920 7680)")
-    qp.add_argument("--repeats", type=int, default=5, help="timed repeats per batch size")
-    qp.add_argument("--osqp-count", type=int, default=480,
+    qp.add_argument("--repeats", type=_positive_int, default=5,
+                    help="timed repeats per batch size")
+    qp.add_argument("--osqp-count", type=_positive_int, default=480,
                     help="QPs per batch also solved by OSQP (its rate is per QP)")
-    qp.add_argument("--exact-count", type=int, default=480,
+    qp.add_argument("--exact-count", type=_positive_int, default=480,
                     help="rollouts per batch also solved with their exact per-rollout QP")
     planner = which.add_parser("planner", help="MCTS plan times: vanilla, M=5, hybrid")
-    planner.add_argument("--device", choices=("cpu", "gpu"), default=None,
-                         help="JAX platform (default: JAX's choice)")
+    _device_argument(planner)
     planner.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     planner.add_argument("--config", metavar="YAML",
                          help="robot/mpc/solver config (default: built-in)")
-    planner.add_argument("--repeats", type=int, default=10, help="timed plans per case")
-    planner.add_argument("--budget", type=float, default=0.08,
+    planner.add_argument("--repeats", type=_positive_int, default=10,
+                         help="timed plans per case")
+    planner.add_argument("--budget", type=_positive_float, default=0.08,
                          help="wall-clock budget of the budgeted search [s]")
     planner.add_argument("--cases", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"],
                          help="a: vanilla M=120, b: M=5, c: hybrid M=5 + MLP")
     planner.add_argument("--roots", nargs="+", default=["walking", "pushed"],
                          choices=["walking", "pushed"])
+    soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
+    soak.add_argument("--duration", type=_positive_float, default=600.0,
+                      help="simulated seconds per run (default: 600)")
+    soak.add_argument("--planners", nargs="+", default=["trot", "mcts"],
+                      choices=["trot", "mcts"], help="gait sources (one run each)")
+    soak.add_argument("--jobs", type=_positive_int, default=2,
+                      help="runs in parallel (one process each)")
+    soak.add_argument("--out", default=os.path.join("runs", "soak"),
+                      help="folder of the runs and soak.json (default: runs/soak)")
+    soak.add_argument("--set", action="append", metavar="KEY=VALUE",
+                      help="config override passed to every run")
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
-    run.add_argument("--config", metavar="YAML", help="run config (default: configs/demo.yaml)")
+    run.add_argument("--config", metavar="YAML",
+                     help=f"run config: a path, or a shipped config's name "
+                          f"({', '.join(shipped_configs())}; default: demo)")
     run.add_argument("--planner", choices=("mcts", "trot"), help="gait source (sim.gait)")
     run.add_argument("--duration", type=float, help="simulated seconds (sim.duration)")
     run.add_argument("--out", default=os.path.join("runs", "latest"),
-                     help="folder for metrics.json, figures and the video (default: runs/latest)")
+                     help="folder for metrics.json, figures, the log and the video "
+                          "(default: runs/latest)")
     run.add_argument("--video", action="store_true", help="render an MP4 off-screen")
     run.add_argument("--viewer", action="store_true", help="open MuJoCo's interactive viewer")
-    run.add_argument("--seed", type=int, default=0, help="planner random seed")
+    run.add_argument("--seed", type=_non_negative_int, default=0, help="planner random seed")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override one config key, e.g. --set sim.trot_frequency=2.0")
-    run.add_argument("--device", choices=("cpu", "gpu"), default=None,
-                     help="JAX platform (default: JAX's choice)")
+    _device_argument(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -62,35 +127,137 @@ CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot"
 
 
 def _select_device(device: str | None) -> None:
-    """Must run before JAX is imported."""
-    if device == "cpu":
-        os.environ["JAX_PLATFORMS"] = "cpu"
-    elif device == "gpu":
-        os.environ["JAX_PLATFORMS"] = "cuda"
+    """Must run before JAX computes anything; checks that the platform exists."""
     os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)
+    if device is not None:
+        import jax
+        jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda"}[device])
+        try:
+            jax.devices()
+        except RuntimeError as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise UsageError(f"--device {device}: no such device here ({first})") from None
+
+
+def check_output_folder(path: str) -> None:
+    """Raises UsageError unless ``path`` is (or can be made) a writable folder."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"--out {path}: exists and is not a folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".write-test-{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as err:
+        raise UsageError(f"--out {path}: cannot write there ({err.strerror})") from None
+
+
+def _check_run_inputs(args) -> None:
+    """Everything of ``mcts-gait run`` that can be checked before compiling."""
+    if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UsageError("--viewer needs a display (DISPLAY is not set); use --video to render "
+                         "off-screen instead")
+    if args.video:
+        try:
+            import imageio.v2  # noqa: F401
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise UsageError("--video needs imageio with ffmpeg: pip install "
+                             "'mcts-gait[video]'") from None
+    check_output_folder(args.out)
+
+
+@contextmanager
+def exit_on_interrupt(message: str):
+    """While active, Ctrl-C prints ``message`` and exits with 130 at once, even inside XLA.
+
+    Python runs signal handlers only between bytecodes, so a KeyboardInterrupt cannot stop a
+    compilation; the C-level handler still writes to the wakeup file descriptor at once, and a
+    thread waiting on it ends the process."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    previous = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    done = threading.Event()
+
+    def watch():
+        while not done.is_set():
+            try:
+                data = reader.recv(1)
+            except OSError:
+                return
+            if done.is_set() or not data:
+                return
+            if data[0] == signal.SIGINT:
+                print(f"\ninterrupted {message}", file=sys.stderr, flush=True)
+                os._exit(EXIT_INTERRUPTED)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        signal.set_wakeup_fd(previous)
+        writer.close()
+        reader.close()
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:                    # argparse: --help, --version, usage errors
+        return int(exit_.code or 0) if not isinstance(exit_.code, str) else EXIT_USAGE
+    name = "mcts-gait " + " ".join(filter(None, [args.command, getattr(args, "benchmark", None)]))
+    try:
+        return _dispatch(args)
+    except UsageError as err:
+        print(f"{name}: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"\n{name}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _dispatch(args) -> int:
     _select_device(getattr(args, "device", None))
-    if getattr(args, "video", False) and not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "egl")      # before MuJoCo is imported
-    if args.command == "run":
-        from mcts_gait import run
-        from mpc_jax.config import ConfigError
-        from sim.robot import ModelError
-        try:
-            run.main(args)
-        except (ConfigError, ModelError) as err:
-            print(f"mcts-gait run: {err}", file=sys.stderr)
-            return 2
-    if args.command == "bench" and args.benchmark == "qp":
-        from mcts_gait import bench_qp
-        bench_qp.main(args)
-    elif args.command == "bench" and args.benchmark == "planner":
-        from mcts_gait import bench_planner
-        bench_planner.main(args)
-    return 0
+    from mpc_jax.config import ConfigError
+    try:
+        if args.command == "run":
+            from mcts_gait import run
+            from sim.config import load_run_config
+            from sim.robot import ModelError
+            try:
+                config = load_run_config(config_path(args.config), run.overrides(args))
+                _check_run_inputs(args)
+                if args.video and not os.environ.get("DISPLAY"):
+                    os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo renders
+                return run.main(args, config)
+            except (ConfigError, ModelError) as err:
+                raise UsageError(str(err)) from None
+        if args.benchmark == "soak":
+            from mcts_gait import bench_soak
+            check_output_folder(args.out)
+            return bench_soak.main(args)
+        if args.config is not None:
+            from mpc_jax.mpc import load_setup
+            args.setup = load_setup(config_path(args.config, default="mpc"))
+        else:
+            args.setup = None
+        if args.json:
+            check_output_folder(os.path.dirname(os.path.abspath(args.json)))
+        if args.benchmark == "qp":
+            from mcts_gait import bench_qp
+            bench_qp.main(args)
+        else:
+            from mcts_gait import bench_planner
+            bench_planner.main(args)
+        return 0
+    except ConfigError as err:
+        raise UsageError(str(err)) from None
 
 
 if __name__ == "__main__":

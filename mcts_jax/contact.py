@@ -113,9 +113,14 @@ def random_completion(key: jax.Array, state: ContactState, length: int, duration
     return contacts
 
 
-def to_schedule(sequence: jax.Array, tree_dt: float, mpc_dt: float) -> jax.Array:
-    """[H, 4] contacts of the tree (each held tree_dt) → [H·tree_dt/mpc_dt, 4] MPC schedule."""
-    ratio = round(tree_dt / mpc_dt)
+def schedule_ratio(tree_dt: float, mpc_dt: float) -> int:
+    """MPC steps per tree step; raises ValueError unless tree_dt is a multiple of mpc_dt."""
+    ratio = round(tree_dt / mpc_dt) if mpc_dt > 0 else 0
     if ratio < 1 or abs(ratio * mpc_dt - tree_dt) > 1e-9:
         raise ValueError(f"the tree step {tree_dt} s must be a multiple of the MPC step {mpc_dt} s")
-    return jnp.repeat(sequence, ratio, axis=-2)
+    return ratio
+
+
+def to_schedule(sequence: jax.Array, tree_dt: float, mpc_dt: float) -> jax.Array:
+    """[H, 4] contacts of the tree (each held tree_dt) → [H·tree_dt/mpc_dt, 4] MPC schedule."""
+    return jnp.repeat(sequence, schedule_ratio(tree_dt, mpc_dt), axis=-2)

@@ -44,7 +44,7 @@ class Status:
     RUNNING = -1
     CONVERGED = 0       # selection reached a terminal node
     CAPPED = 1          # expansion cap, tree capacity or time budget
-    FAILED = 2          # the root has no feasible child, or the root is not finite
+    FAILED = 2          # the root has no feasible child, non-finite values or negative timers
     NAMES = ("converged", "capped", "failed")
 
 
@@ -84,8 +84,10 @@ class PlannerConfig:
     child_buckets: tuple[int, ...] = (4, 8, 16)
 
     def __post_init__(self):
+        if not self.tree_dt > 0:
+            raise ValueError(f"tree_dt must be positive, got {self.tree_dt}")
         steps = self.horizon / self.tree_dt
-        if self.tree_dt <= 0 or abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
             raise ValueError(f"the horizon {self.horizon} s must be a positive multiple of the "
                              f"tree step {self.tree_dt} s")
         if self.rollouts < 0:
@@ -106,13 +108,14 @@ class PlannerConfig:
         """H, the depth of terminal nodes."""
         return round(self.horizon / self.tree_dt)
 
-    def check_mpc(self, setup: MPCSetup) -> None:
-        """Raises unless the MPC's horizon is the tree's and its step divides the tree step."""
-        contact.to_schedule(jnp.zeros((1, 4), bool), self.tree_dt, setup.mpc.dt)
-        mpc_horizon = setup.mpc.horizon * setup.mpc.dt
+    def check_mpc(self, mpc: condensed.MPCConfig) -> None:
+        """Raises ValueError unless the MPC's horizon is the tree's and its step divides the
+        tree step."""
+        contact.schedule_ratio(self.tree_dt, mpc.dt)
+        mpc_horizon = mpc.horizon * mpc.dt
         if abs(mpc_horizon - self.horizon) > 1e-6:
             raise ValueError(f"the planner's horizon ({self.horizon} s) must equal the MPC's "
-                             f"({setup.mpc.horizon} × {setup.mpc.dt} s = {mpc_horizon:g} s)")
+                             f"({mpc.horizon} × {mpc.dt} s = {mpc_horizon:g} s)")
 
 
 class Root(NamedTuple):
@@ -343,10 +346,31 @@ def _search(search: _Search, root: Root, value_params: Any, max_expansions: int,
     return jax.lax.while_loop(cond, body, search)
 
 
+def check_root(root: Root, setup: MPCSetup) -> None:
+    """Raises ValueError naming the field of ``root`` whose trailing shape is wrong (a leading
+    batch shape is allowed). Values are checked inside the search: a root with non-finite
+    state, feet or reference, or non-finite or negative timers, gives status FAILED."""
+    horizon = setup.mpc.horizon
+    expected = {"problem.state": (root.problem.state, (12,)),
+                "problem.reference": (root.problem.reference, (horizon + 1, 12)),
+                "problem.contact": (root.problem.contact, (contact.NUM_LEGS,)),
+                "problem.feet": (root.problem.feet, (contact.NUM_LEGS, 3)),
+                "timers.contact": (root.timers.contact, (contact.NUM_LEGS,)),
+                "timers.swing_time": (root.timers.swing_time, (contact.NUM_LEGS,)),
+                "timers.stance_time": (root.timers.stance_time, (contact.NUM_LEGS,))}
+    for name, (array, tail) in expected.items():
+        shape = jnp.shape(array)
+        if shape[len(shape) - len(tail):] != tail:
+            raise ValueError(f"root.{name} must have shape [..., {', '.join(map(str, tail))}], "
+                             f"got {list(shape)}")
+
+
 def _start(key: jax.Array, root: Root, config: PlannerConfig) -> _Search:
     tree = init_tree(root.timers, config.capacity, config.depth)
+    timers = jnp.stack([root.timers.swing_time, root.timers.stance_time])
     finite = jnp.all(jnp.isfinite(root.problem.state)) & jnp.all(jnp.isfinite(
-        root.problem.feet)) & jnp.all(jnp.isfinite(root.problem.reference))
+        root.problem.feet)) & jnp.all(jnp.isfinite(root.problem.reference)) & jnp.all(
+        jnp.isfinite(timers)) & jnp.all(timers >= 0)
     status = jnp.where(finite, Status.RUNNING, Status.FAILED).astype(jnp.int32)
     return _Search(tree, key, jnp.zeros((), jnp.int32), status, jnp.zeros((), jnp.int32))
 
@@ -380,7 +404,8 @@ def plan(key: jax.Array, root: Root, value_params: Any = None, *, config: Planne
     Returns:
       A :class:`PlanResult`. ``jax.vmap`` over (key, root) plans for many robots at once.
     """
-    config.check_mpc(setup)
+    config.check_mpc(setup.mpc)
+    check_root(root, setup)
     search = _search(_start(key, root, config), root, value_params, config.max_expansions,
                      config=config, setup=setup, value_fn=value_fn)
     return _result(search, config, setup)
@@ -407,7 +432,8 @@ def plan_with_budget(key: jax.Array, root: Root, value_params: Any = None, *,
     The first call of each phase compiles (seconds): before the control loop starts, call it
     once with a large budget and ``value_only_after=0`` and once with ``value_only_after=1``.
     """
-    config.check_mpc(setup)
+    config.check_mpc(setup.mpc)
+    check_root(root, setup)
     start = time.perf_counter()
     search = _start_jit(key, root, config=config)
     phases = [(config, value_only_after * budget if value_fn is not None else budget)]

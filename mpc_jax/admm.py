@@ -23,8 +23,11 @@ Batching. Leading dimensions of the inputs are batch dimensions and broadcast ag
 Constraint matrices can be dense arrays or :class:`BlockDiagonal` (identical results, far fewer
 operations for block-structured constraints such as friction pyramids).
 
-Statuses are integers (:class:`Status`); an infeasible or unbounded problem, or one with NaN/inf in
-P, q or A (or NaN in l, u), returns its status and finite arrays, never NaN.
+Statuses are integers (:class:`Status`); an infeasible or unbounded problem, one with NaN/inf in
+P, q or A (or NaN in l, u), or a non-convex one (P not positive semidefinite, detected as OSQP
+does: the factorisation of the KKT matrix fails, at the start or after a ρ update) returns its
+status and finite arrays, never NaN. A warm start with non-finite entries is ignored for that
+problem (it starts cold).
 """
 
 from __future__ import annotations
@@ -56,8 +59,9 @@ class Status:
     PRIMAL_INFEASIBLE = 2
     DUAL_INFEASIBLE = 3
     NON_FINITE_INPUT = 4
+    NON_CONVEX = 5          # the KKT matrix P + σI + Aᵀdiag(ρ)A is not positive definite
     NAMES = ("solved", "max_iter_reached", "primal_infeasible", "dual_infeasible",
-             "non_finite_input")
+             "non_finite_input", "non_convex")
 
 
 def status_name(status) -> str | np.ndarray:
@@ -195,7 +199,8 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
       A: [..., m, n] constraint matrix, or a :class:`BlockDiagonal`.
       l, u: [..., m] bounds (may hold -inf / +inf).
       warm_start: optional ``(x, y)`` of shapes broadcastable to [..., n] and [..., m]; ``y`` may
-        be None. Typically the previous solution of a similar problem.
+        be None. Typically the previous solution of a similar problem. A problem whose warm
+        start holds NaN or inf starts cold instead.
       The remaining keywords are :class:`Settings`.
 
     Returns:
@@ -225,6 +230,10 @@ def _canonicalise(P, q, A, l, u, warm_start):
     """Checks shapes; returns batch-last arrays and the batch shape of the inputs."""
     blocked = isinstance(A, BlockDiagonal)
     arrays = [P, q, A.blocks if blocked else A, l, u]
+    for name, a in zip("PqAlu", arrays, strict=True):
+        if a is None:
+            raise ValueError(f"{name} must be an array, got None (use zeros for no linear cost, "
+                             "±inf for a free bound)")
     dtype = jnp.result_type(*[jnp.asarray(a).dtype for a in arrays])
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
@@ -264,10 +273,26 @@ def _canonicalise(P, q, A, l, u, warm_start):
     x0 = jnp.zeros((n, batch), dtype)
     y0 = jnp.zeros((m, batch), dtype)
     if warm_start is not None:
-        wx, wy = warm_start
-        x0 = last(jnp.asarray(wx, dtype), (n,))
-        if wy is not None:
-            y0 = last(jnp.asarray(wy, dtype), (m,))
+        if not isinstance(warm_start, (tuple, list)) or len(warm_start) != 2:
+            raise ValueError("warm_start must be a pair (x, y); y may be None")
+        for name, w, size in (("x", warm_start[0], n), ("y", warm_start[1], m)):
+            if w is None and name == "y":
+                continue
+            w = jnp.asarray(w, dtype)
+            try:
+                np.broadcast_shapes(w.shape, batch_shape + (size,))
+            except ValueError:
+                raise ValueError(f"warm_start {name} must broadcast to {batch_shape + (size,)}, "
+                                 f"got {w.shape}") from None
+            if w.ndim < 1 or w.shape[-1] != size:
+                raise ValueError(f"warm_start {name} must have shape [..., {size}], got {w.shape}")
+            w = last(w, (size,))
+            if name == "x":
+                x0 = w
+            else:
+                y0 = w
+        cold = ~(jnp.isfinite(x0).all(0) & jnp.isfinite(y0).all(0))
+        x0, y0 = jnp.where(cold, 0.0, x0), jnp.where(cold, 0.0, y0)
     return P, last(q, (n,)), A, last(l, (m,)), last(u, (m,)), x0, y0, batch_shape
 
 
@@ -405,14 +430,19 @@ def _rho_vector(rho, row_type):
 
 
 def _kkt_inverse(data, rho_vec, sigma):
-    """(P̄ + σI + Āᵀdiag(ρ)Ā)⁻¹ [n, n, B'] by Cholesky factorisation."""
+    """((P̄ + σI + Āᵀdiag(ρ)Ā)⁻¹ [n, n, B'], factorised [B']) by Cholesky factorisation.
+
+    Where the matrix is not positive definite (P not positive semidefinite) the factorisation
+    fails: that problem's inverse is zero (its iterates stay finite) and ``factorised`` False."""
     n = data.P.shape[0]
     eye = jnp.eye(n, dtype=data.P.dtype)
     kkt = data.P + sigma * eye[..., None] + _a_gram(data.A, rho_vec)
     kkt = jnp.moveaxis(kkt, -1, 0)
     chol = jnp.linalg.cholesky(kkt)
+    factorised = jnp.all(jnp.isfinite(chol), axis=(1, 2))
     inverse = jax.vmap(lambda L: jax.scipy.linalg.cho_solve((L, True), eye))(chol)
-    return jnp.moveaxis(inverse, 0, -1)
+    inverse = jnp.where(factorised[:, None, None], inverse, 0.0)
+    return jnp.moveaxis(inverse, 0, -1), factorised
 
 
 def _slack_dual(v, rho_vec, bounds):
@@ -566,6 +596,10 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
     def kkt_inverse(rho):
         return _kkt_inverse(data, _rho_vector(rho, row_type), settings.sigma)
 
+    def refactorise(change, rho, loop):
+        inverse, factorised = kkt_inverse(rho)
+        return jnp.where(change, inverse, loop.kkt_inv), change & ~factorised
+
     def run_chunk(loop, rho_vec, active_steps):
         """check_termination iterations, of which the first ``active_steps`` take effect."""
         def one(i, it):
@@ -591,12 +625,13 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
         change = still & ((estimate > loop.rho * settings.adaptive_rho_tolerance)
                           | (estimate < loop.rho / settings.adaptive_rho_tolerance))
         rho = jnp.where(change, estimate, loop.rho)
-        kkt_inv = jax.lax.cond(jnp.any(change),
-                               lambda: jnp.where(change, kkt_inverse(rho), loop.kkt_inv),
-                               lambda: loop.kkt_inv)
+        kkt_inv, failed = jax.lax.cond(jnp.any(change), lambda: refactorise(change, rho, loop),
+                                       lambda: (loop.kkt_inv, jnp.zeros_like(change)))
+        # A failed refactorisation (non-convex P) stops the problem with that status.
+        status = jnp.where((status < 0) & failed, Status.NON_CONVEX, status).astype(jnp.int32)
         # z and y stay as they are; v = z + y/ρ is re-expressed with the new ρ.
         z, y = _slack_dual(it.v, rho_vec, bounds)
-        return rho, kkt_inv, _Iterate(it.x, z + y / _rho_vector(rho, row_type))
+        return rho, kkt_inv, _Iterate(it.x, z + y / _rho_vector(rho, row_type)), status
 
     def body(loop):
         rho_vec = _rho_vector(loop.rho, row_type)
@@ -621,8 +656,9 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
         if not settings.adaptive_rho:
             return _Loop(it, loop.rho, loop.kkt_inv, status, iterations, count)
         due = (count % settings.adaptive_rho_interval == 0) & jnp.any(status < 0)
-        rho, kkt_inv, it = jax.lax.cond(due, lambda: adapt_rho(loop, it, chk, status, rho_vec),
-                                        lambda: (loop.rho, loop.kkt_inv, it))
+        rho, kkt_inv, it, status = jax.lax.cond(
+            due, lambda: adapt_rho(loop, it, chk, status, rho_vec),
+            lambda: (loop.rho, loop.kkt_inv, it, status))
         return _Loop(it, rho, kkt_inv, status, iterations, count)
 
     def cond(loop):
@@ -682,7 +718,9 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     # Warm start: x̄ = D⁻¹x, ȳ = cE⁻¹y, z̄ = Π(Āx̄), carried as v = z̄ + ȳ/ρ (cold: v = Π(0)).
     xs = x0 / D
     v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
-    loop = _Loop(_Iterate(xs, v0), rho, _kkt_inverse(data, rho_vec, settings.sigma), status0,
+    kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
+    status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
+    loop = _Loop(_Iterate(xs, v0), rho, kkt_inv, status0,
                  jnp.zeros(batch, jnp.int32), jnp.zeros((), jnp.int32))
 
     # Once few problems still run, carry on with those alone (the batch's slowest decide how

@@ -11,6 +11,7 @@ import dataclasses
 import os
 from collections.abc import Sequence
 
+from mcts_gait import config_path
 from mcts_jax.search import PlannerConfig
 from mpc_jax import admm, condensed
 from mpc_jax.config import load_yaml, parse_overrides
@@ -18,8 +19,6 @@ from mpc_jax.mpc import MPC_SOLVER
 from sim.controller import ControllerConfig
 from sim.terrain import TerrainConfig
 
-CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
-DEMO_CONFIG = os.path.join(CONFIGS, "demo.yaml")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +39,9 @@ class PushConfig:
     swing_phase: float = 0.0
 
     def __post_init__(self):
+        if self.duration < 0 or not self.interval > self.duration:
+            raise ValueError(f"push.interval ({self.interval} s) must be longer than "
+                             f"push.duration ({self.duration} s ≥ 0)")
         if not 0.0 <= self.swing_phase < 1.0:
             raise ValueError(f"swing_phase must lie in [0, 1), got {self.swing_phase}")
 
@@ -83,11 +85,23 @@ class SimConfig:
             raise ValueError(f"sim.gait must be 'mcts' or 'trot', got {self.gait!r}")
         if self.mpc_every < 1 or self.plan_every < 1:
             raise ValueError("sim.mpc_every and sim.plan_every must be at least 1")
+        for name in ("timestep", "plan_budget", "trot_frequency"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"sim.{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 < self.trot_duty < 1.0:
+            raise ValueError(f"sim.trot_duty must lie in (0, 1), got {self.trot_duty}")
+        if self.settle_time < 0 or self.fall_height < 0:
+            raise ValueError("sim.settle_time and sim.fall_height must be non-negative")
+        if not self.duration > self.settle_time:
+            raise ValueError(f"sim.duration ({self.duration} s) must be longer than "
+                             f"sim.settle_time ({self.settle_time} s, standing before walking)")
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """A closed-loop run (``mcts-gait run --config``)."""
+    """A closed-loop run (``mcts-gait run --config``); the sections must agree: the planner's
+    horizon is the MPC's and its tree step a multiple of the MPC's step, and the MCTS gait source
+    needs rollouts (M = 0 scores nodes by a value function alone, which a run has not got)."""
 
     model: str = ""
     mpc: condensed.MPCConfig = condensed.MPCConfig()
@@ -97,14 +111,27 @@ class RunConfig:
     sim: SimConfig = SimConfig()
     terrain: TerrainConfig = TerrainConfig()
 
+    def __post_init__(self):
+        if self.sim.gait != "mcts":
+            return
+        self.planner.check_mpc(self.mpc)
+        if self.planner.rollouts == 0:
+            raise ValueError("planner.rollouts = 0 means scoring nodes by a value function "
+                             "alone, and the run has none: use planner.rollouts ≥ 1")
+        if (self.sim.plan_every * self.sim.timestep) > self.planner.horizon + 1e-9:
+            raise ValueError(f"plans every {self.sim.plan_every * self.sim.timestep:g} s "
+                             f"outlast the planner's horizon ({self.planner.horizon:g} s)")
+
 
 def load_run_config(path: str | os.PathLike | None = None,
                     overrides: Sequence[str] = ()) -> RunConfig:
-    """Reads a run config (default: ``configs/demo.yaml``), with ``section.key=value``
-    overrides; a relative ``model`` path is taken relative to the config file."""
-    path = DEMO_CONFIG if path is None else os.fspath(path)
-    config = load_yaml(path, RunConfig, parse_overrides(overrides))
+    """Reads a run config (default: the shipped ``demo.yaml``; a bare name such as ``demo``
+    names a shipped config), with ``section.key=value`` overrides. A relative ``model`` path is
+    taken relative to the config file, or to the current directory when an override sets it."""
+    path = config_path(path)
+    parsed = parse_overrides(overrides)
+    config = load_yaml(path, RunConfig, parsed)
     if config.model and not os.path.isabs(config.model):
-        config = dataclasses.replace(config, model=os.path.join(
-            os.path.dirname(os.path.abspath(path)), config.model))
+        base = os.getcwd() if "model" in parsed else os.path.dirname(os.path.abspath(path))
+        config = dataclasses.replace(config, model=os.path.join(base, config.model))
     return config

@@ -1,7 +1,7 @@
 """The closed loop in C MuJoCo at 1 kHz: measure, plan (12.5 Hz), MPC (250 Hz), leg control.
 
-``Simulation(config).run()`` returns a :class:`Log` of the run; ``sim.metrics`` turns it into
-the figures of ``metrics.json``. Gait sources: a periodic trot, or the MCTS planner replanning
+``Simulation(config).run(log_dir)`` streams the run's records to disk (``sim.log``) and returns a
+reader of them; ``sim.metrics`` turns the log into the figures of ``metrics.json``. Gait sources: a periodic trot, or the MCTS planner replanning
 from the executed contact state and timers. A plan that fails (status failed, or non-finite
 values) is replaced by the last valid plan, or a trot when there is none, and counted as a
 fallback; a plan slower than the budget is counted as a timeout (with ``sim.realtime`` the budget
@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -24,31 +22,8 @@ from mpc_jax.mpc import MPCSetup
 from mpc_jax.reference import Command
 from sim import controller, robot
 from sim.config import RunConfig
+from sim.log import LogReader, LogWriter
 from sim.terrain import Terrain
-
-
-class Log(NamedTuple):
-    """Per physics step records of a run (numpy arrays, T steps) and per event lists."""
-
-    time: np.ndarray               # [T]
-    com: np.ndarray                # [T, 3]
-    velocity: np.ndarray           # [T, 3] CoM velocity (world)
-    euler: np.ndarray              # [T, 3]
-    contact: np.ndarray            # [T, 4] executed contact (stance)
-    touching: np.ndarray           # [T, 4] feet touching the ground in the physics
-    command: np.ndarray            # [T, 3] commanded forward, lateral, yaw rate
-    pushing: np.ndarray            # [T] bool, a push is applied
-    mpc_cost: np.ndarray           # [K] tracking cost P̃ of each MPC solve
-    mpc_status: np.ndarray         # [K] solver status of each MPC solve
-    push_times: list               # start time of each push [s]
-    plan_times: list               # wall time of each plan [s]
-    plan_expansions: list
-    plan_status: list
-    fallbacks: int
-    timeouts: int
-    fell: bool
-    fall_time: float | None
-    seconds: float                 # wall time of the run
 
 
 def _euler(quat: np.ndarray) -> np.ndarray:
@@ -73,8 +48,6 @@ class Simulation:
         self.index = robot.index(self.model)
         params = robot.srb_params(self.model, self.index)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
-        if config.sim.gait == "mcts":
-            config.planner.check_mpc(self.setup)
         self.data = mujoco.MjData(self.model)
         self._jacobian = np.zeros((3, self.model.nv))
         self._limits = jnp.asarray(self.index.torque_limits)
@@ -138,20 +111,17 @@ class Simulation:
 
     # -- the loop ---------------------------------------------------------------------------
 
-    def run(self, progress_bar: bool = False, on_step=None) -> Log:
-        """Simulates ``sim.duration`` seconds; ``on_step(sim)`` is called after each step."""
+    def run(self, log_dir: str, progress_bar: bool = False, on_step=None) -> LogReader:
+        """Simulates ``sim.duration`` seconds, streaming the records to ``log_dir``
+        (``sim.log``); ``on_step(sim)`` is called after each step. Ctrl-C (KeyboardInterrupt)
+        ends the run early: the log then holds the simulated part, marked ``interrupted``."""
         cfg = self.config.sim
         self.reset()
         state = controller.init_state(self.setup)
         stand = controller.make_gait(0.0, self.setup.mpc.dt, jnp.ones((1, 4), bool))
         gait, plan_gait = stand, None
         steps = int(round(cfg.duration / cfg.timestep))
-        records = {k: [] for k in ("time", "com", "velocity", "euler", "contact", "touching",
-                                   "command", "pushing")}
-        mpc_cost, mpc_status = [], []
-        push_times, plan_times, plan_expansions, plan_status = [], [], [], []
-        fallbacks = timeouts = 0
-        fell, fall_time = False, None
+        fell, fall_time, interrupted = False, None, False
         push_end = -1.0
         next_push = cfg.settle_time + cfg.push.interval
         key = jax.random.key(self.seed)
@@ -164,66 +134,70 @@ class Simulation:
         commands = {False: ((0.0, 0.0, 0.0), Command.create(height=height)),
                     True: ((cfg.forward, cfg.lateral, cfg.yaw_rate),
                            Command.create(cfg.forward, cfg.lateral, cfg.yaw_rate, height))}
+        writer = LogWriter(log_dir)
         start_wall = time.perf_counter()
-        for step in range(steps):
-            mujoco.mj_step1(self.model, self.data)
-            now = float(self.data.time)
-            walking = now >= cfg.settle_time
-            command_values, command = commands[walking]
-            measurement = self.measure()
-            if walking and cfg.gait == "trot" and step % cfg.mpc_every == 0:
-                gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty, self.setup.mpc.dt)
-            if walking and cfg.gait == "mcts" and step % cfg.plan_every == 0:
-                key, sub = jax.random.split(key)
-                gait, plan_gait, failed, seconds, result = self._replan(
-                    sub, state, measurement, command, plan_gait, now)
-                fallbacks += failed
-                timeouts += seconds > cfg.plan_budget
-                plan_times.append(seconds)
-                plan_expansions.append(int(result.expansions))
-                plan_status.append(int(result.status))
-            with_mpc = step % cfg.mpc_every == 0
-            state, torques = self._control(state, measurement, gait, command, with_mpc=with_mpc)
-            if with_mpc:
-                mpc_cost.append(float(state.mpc_cost))
-                mpc_status.append(int(state.mpc_status))
-            self.data.ctrl[self.index.actuators.reshape(-1)] = np.asarray(torques).reshape(-1)
-            # Pushes: after each interval, once the first swinging foot reaches the phase.
-            self.data.xfrc_applied[base] = 0.0
-            if cfg.push.force and walking and now >= next_push and push_end < now:
-                swing = np.asarray(self._progress(state, gait, jnp.asarray(now, jnp.float32)))
-                if np.any(swing >= cfg.push.swing_phase):
-                    push_times.append(now)
-                    push_end = now + cfg.push.duration
-                    next_push = now + cfg.push.interval
-            pushing = now < push_end
-            if pushing:
-                self.data.xfrc_applied[base, 1] = cfg.push.force
-            mujoco.mj_step2(self.model, self.data)
-            records["time"].append(now)
-            records["com"].append(measurement.state[0:3])
-            records["velocity"].append(measurement.state[3:6])
-            records["euler"].append(measurement.state[6:9])
-            records["contact"].append(np.asarray(state.phase.contact))
-            records["touching"].append(self.touching())
-            records["command"].append(command_values)
-            records["pushing"].append(pushing)
-            if bar is not None and step % 50 == 0:
-                bar.update(50)
-            if on_step is not None:
-                on_step(self)
-            clearance = measurement.state[2] - measurement.ground
-            if clearance < cfg.fall_height or np.any(np.abs(measurement.state[6:8]) > 1.0):
-                fell, fall_time = True, now
-                break
-        if bar is not None:
-            bar.close()
-        arrays = {k: np.asarray(v) for k, v in records.items()}
-        return Log(**arrays, mpc_cost=np.asarray(mpc_cost), mpc_status=np.asarray(mpc_status),
-                   push_times=push_times, plan_times=plan_times,
-                   plan_expansions=plan_expansions, plan_status=plan_status,
-                   fallbacks=fallbacks, timeouts=timeouts, fell=fell, fall_time=fall_time,
-                   seconds=time.perf_counter() - start_wall)
+        try:
+            for step in range(steps):
+                mujoco.mj_step1(self.model, self.data)
+                now = float(self.data.time)
+                walking = now >= cfg.settle_time
+                command_values, command = commands[walking]
+                measurement = self.measure()
+                if walking and cfg.gait == "trot" and step % cfg.mpc_every == 0:
+                    gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty,
+                                           self.setup.mpc.dt)
+                if walking and cfg.gait == "mcts" and step % cfg.plan_every == 0:
+                    key, sub = jax.random.split(key)
+                    gait, plan_gait, failed, seconds, result = self._replan(
+                        sub, state, measurement, command, plan_gait, now)
+                    writer.event("plans", time=now, seconds=seconds,
+                                 expansions=int(result.expansions), status=int(result.status),
+                                 fallback=failed, finite=bool(np.isfinite(result.cost)))
+                with_mpc = step % cfg.mpc_every == 0
+                state, torques = self._control(state, measurement, gait, command,
+                                               with_mpc=with_mpc)
+                torques = np.asarray(torques)
+                if with_mpc:
+                    writer.event("mpc", time=now, cost=float(state.mpc_cost),
+                                 status=int(state.mpc_status),
+                                 finite=bool(np.all(np.isfinite(torques))
+                                             and np.all(np.isfinite(state.forces))))
+                self.data.ctrl[self.index.actuators.reshape(-1)] = torques.reshape(-1)
+                # Pushes: after each interval, once the first swinging foot reaches the phase.
+                self.data.xfrc_applied[base] = 0.0
+                if cfg.push.force and walking and now >= next_push and push_end < now:
+                    swing = np.asarray(self._progress(state, gait,
+                                                      jnp.asarray(now, jnp.float32)))
+                    if np.any(swing >= cfg.push.swing_phase):
+                        writer.event("pushes", time=now)
+                        push_end = now + cfg.push.duration
+                        next_push = now + cfg.push.interval
+                pushing = now < push_end
+                if pushing:
+                    self.data.xfrc_applied[base, 1] = cfg.push.force
+                mujoco.mj_step2(self.model, self.data)
+                writer.step(time=now, com=measurement.state[0:3],
+                            velocity=measurement.state[3:6], euler=measurement.state[6:9],
+                            contact=np.asarray(state.phase.contact), touching=self.touching(),
+                            command=command_values, pushing=pushing)
+                if bar is not None and step % 50 == 0:
+                    bar.update(50)
+                if on_step is not None:
+                    on_step(self)
+                clearance = measurement.state[2] - measurement.ground
+                if not (clearance >= cfg.fall_height) or not np.all(
+                        np.abs(measurement.state[6:8]) <= 1.0):     # NaN counts as a fall
+                    fell, fall_time = True, now
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+            writer.close(fell=fell, fall_time=fall_time, interrupted=interrupted,
+                         seconds=time.perf_counter() - start_wall, timestep=cfg.timestep,
+                         gait=cfg.gait, plan_budget=cfg.plan_budget, realtime=cfg.realtime)
+        return LogReader(log_dir)
 
     def _replan(self, key, state, measurement, command, last_gait, now):
         """One plan from the executed contact state; returns (gait, plan gait, failed, seconds,
@@ -270,9 +244,10 @@ class Simulation:
         return time.perf_counter() - start
 
 
-def run(config: RunConfig, seed: int = 0, progress_bar: bool = False) -> tuple[Log, float]:
+def run(config: RunConfig, log_dir: str, seed: int = 0,
+        progress_bar: bool = False) -> tuple[LogReader, float]:
     """Builds, compiles and runs a simulation; returns the log and the compile seconds."""
     simulation = Simulation(config, seed)
     compile_seconds = simulation.warm_up()
-    return simulation.run(progress_bar=progress_bar), compile_seconds
+    return simulation.run(log_dir, progress_bar=progress_bar), compile_seconds
 

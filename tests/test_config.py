@@ -5,10 +5,9 @@ import os
 
 import pytest
 
+from mcts_gait import CONFIGS
 from mpc_jax.config import ConfigError, from_dict, load_yaml, to_dict
 from mpc_jax.mpc import MPC_SOLVER, MPCSetup, load_setup
-
-CONFIGS = os.path.join(os.path.dirname(__file__), "..", "configs")
 
 
 def test_shipped_config_matches_the_defaults():

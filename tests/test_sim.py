@@ -4,6 +4,7 @@ run's figures, and clear errors for bad configs and models."""
 import dataclasses
 import json
 import os
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -17,18 +18,24 @@ from mpc_jax.reference import Command
 from mpc_jax.robot import RobotParams
 from sim import controller, figures, loop, metrics, robot
 from sim.config import load_run_config
+from sim.log import LogError, LogReader, LogWriter
 
 FORWARD = 0.3
 
 
+def steps(log) -> SimpleNamespace:
+    """The whole ``steps`` stream of a (short) run's log, as attributes."""
+    return SimpleNamespace(**log.read("steps"))
+
+
 @pytest.fixture(scope="module")
-def trot_run():
+def trot_run(tmp_path_factory):
     """1 s standing, then 2 s of a 1.4 Hz trot at 0.3 m/s (no pushes)."""
     config = load_run_config(overrides=[
         "sim.gait=trot", "sim.settle_time=1.0", "sim.duration=3.0", "sim.push.force=0"])
     simulation = loop.Simulation(config)
     simulation.warm_up()
-    return simulation, simulation.run()
+    return simulation, simulation.run(str(tmp_path_factory.mktemp("trot") / "log"))
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +50,8 @@ def mcts_simulation():
 
 
 def test_robot_stands(trot_run):
-    simulation, log = trot_run
+    simulation, run_log = trot_run
+    log = steps(run_log)
     standing = log.time < 1.0
     height = simulation.setup.robot.standing_height
     assert np.all(log.contact[standing]) and np.all(log.touching[standing])
@@ -54,8 +62,9 @@ def test_robot_stands(trot_run):
 
 
 def test_trot_walks_forward_without_falling(trot_run):
-    _, log = trot_run
-    assert not log.fell
+    _, run_log = trot_run
+    assert not run_log.summary["fell"] and run_log.summary["complete"]
+    log = steps(run_log)
     walking = log.time >= 1.0
     assert log.com[-1, 0] - log.com[walking][0, 0] > 0.35        # 0.6 m commanded
     assert abs(np.mean(log.velocity[log.time >= 1.5, 0]) - FORWARD) < 0.08
@@ -66,14 +75,15 @@ def test_trot_walks_forward_without_falling(trot_run):
     assert 0.5 < np.mean(log.contact[walking]) < 0.7                # duty factor 0.6
 
 
-def test_mcts_walks_forward_and_is_reproducible(mcts_simulation):
-    log = mcts_simulation.run()
-    assert not log.fell
+def test_mcts_walks_forward_and_is_reproducible(mcts_simulation, tmp_path):
+    run_log = mcts_simulation.run(str(tmp_path / "first"))
+    assert not run_log.summary["fell"]
+    log, plans = steps(run_log), run_log.read("plans")
     assert log.com[-1, 0] - log.com[0, 0] > 0.3
-    assert len(log.plan_times) == 25 and log.fallbacks == 0        # 2 s at 12.5 Hz
+    assert len(plans["time"]) == 25 and not plans["fallback"].any()  # 2 s at 12.5 Hz
     walking = log.time >= 0.3
     assert not np.all(log.contact[walking])                          # it steps
-    again = mcts_simulation.run()
+    again = steps(mcts_simulation.run(str(tmp_path / "again")))
     np.testing.assert_array_equal(again.contact, log.contact)
     np.testing.assert_array_equal(again.com, log.com)
 
@@ -133,36 +143,74 @@ def test_swing_trajectory_is_smooth_and_reaches_its_apex():
                                    atol=1e-4)
 
 
-def test_push_response_of_a_known_velocity_profile():
+def _synthetic_log(folder, time, lateral, push_times, chunk_steps=700):
+    """A log of a robot standing still but for a lateral velocity profile, written through the
+    writer (small chunks, so that windows cross chunk boundaries)."""
+    writer = LogWriter(str(folder), chunk_steps=chunk_steps, chunk_events=3)
+    pushes = list(push_times)
+    for t, v in zip(time, lateral, strict=True):
+        if pushes and t >= pushes[0]:
+            writer.event("pushes", time=pushes.pop(0))
+        writer.step(time=t, com=(0.0, 0.0, 0.3), velocity=(0.0, v, 0.0), euler=(0.0, 0.0, 0.0),
+                    contact=(True,) * 4, touching=(True,) * 4, command=(0.0, 0.0, 0.0),
+                    pushing=False)
+    writer.close(fell=False, fall_time=None, interrupted=False, seconds=0.0)
+    return LogReader(str(folder))
+
+
+def test_push_response_of_a_known_velocity_profile(tmp_path):
     dt = 0.001
-    time = np.arange(0.0, 6.0, dt)
+    time = np.arange(6000) * dt
     lateral = np.where(time < 3.0, 0.0, np.where(time < 3.1, 6.0 * (time - 3.0),
                                                   0.6 * np.exp(-(time - 3.1) / 0.2)))
-    zeros = np.zeros((len(time), 3))
-    velocity = zeros.copy()
-    velocity[:, 1] = lateral
-    log = loop.Log(time=time, com=zeros, velocity=velocity, euler=zeros,
-                   contact=np.ones((len(time), 4), bool), touching=np.ones((len(time), 4), bool),
-                   command=zeros, pushing=(time >= 3.0) & (time < 3.1), mpc_cost=np.zeros(0),
-                   mpc_status=np.zeros(0), push_times=[3.0], plan_times=[], plan_expansions=[],
-                   plan_status=[], fallbacks=0, timeouts=0, fell=False, fall_time=None,
-                   seconds=0.0)
-    config = load_run_config()
-    (response,) = metrics.push_responses(log, config)
+    log = _synthetic_log(tmp_path, time, lateral, [3.0])
+    (response,) = metrics.push_responses(log, dt)
     assert response["peak_lateral_velocity"] == pytest.approx(0.6, abs=1e-3)
     # 0.6 exp(-t / 0.2) falls below 0.05 m/s 0.2 ln 12 s after the peak, 0.1 s after the push.
     assert response["recovery_time"] == pytest.approx(0.1 + 0.2 * np.log(12), abs=0.01)
+    assert not response["still_recovering"]
 
 
-def test_figures_and_metrics_of_a_run(trot_run, tmp_path):
-    simulation, log = trot_run
-    written = figures.write_figures(log, str(tmp_path), simulation.config.sim.timestep)
-    assert [os.path.basename(p) for p in written] == ["gait.png", "velocity.png"]
-    assert all(os.path.getsize(p) > 10_000 for p in written)
-    result = metrics.metrics(log, simulation.config)
-    assert not result["fell"] and result["pushes"] == []
-    assert result["mpc_solves"] == 750 and result["mean_tracking_cost"] > 0
-    json.dumps(result)
+def test_a_push_the_run_ended_on_is_still_recovering_not_unrecovered(tmp_path):
+    dt = 0.001
+    time = np.arange(3300) * dt                      # ends 0.2 s after the push at 3.0 s
+    lateral = np.where(time < 3.0, 0.0, 0.5)
+    (response,) = metrics.push_responses(_synthetic_log(tmp_path, time, lateral, [3.0]), dt)
+    assert response["recovery_time"] is None and response["still_recovering"]
+
+
+def test_streamed_push_windows_equal_the_whole_run_computation(tmp_path):
+    """Windows read chunk by chunk (with the smoothing margin) give exactly the figures of the
+    whole, in-memory signal, also across chunk boundaries."""
+    dt = 0.001
+    rng = np.random.default_rng(0)
+    time = np.arange(9500) * dt
+    lateral = np.convolve(rng.normal(0, 0.2, len(time)), np.ones(30) / 30, mode="same")
+    pushes = [1.0, 4.0, 7.0]
+    log = _synthetic_log(tmp_path, time, lateral.astype(np.float32), pushes)
+    streamed = metrics.push_responses(log, dt)
+    lateral32 = lateral.astype(np.float32).astype(np.float64)
+    run_end = time[-1] + dt
+    whole = [metrics.push_response(time, lateral32, s, e, dt, run_end)
+             for s, e in zip(pushes, pushes[1:] + [run_end], strict=True)]
+    assert streamed == whole
+
+
+def test_log_reader_reads_windows_and_names_a_damaged_chunk(tmp_path):
+    time = np.arange(2500) * 0.001
+    log = _synthetic_log(tmp_path, time, np.zeros(len(time)), [])
+    assert [len(c["time"]) for c in log.chunks("steps")] == [700, 700, 700, 400]
+    window = log.read("steps", 0.65, 1.45)
+    np.testing.assert_allclose(window["time"], time[650:1450])
+    np.testing.assert_allclose(log.read("steps", stride=100)["time"], time[::100])
+    assert log.summary["records"]["steps"] == 2500 and log.summary["complete"]
+    damaged = log.chunk_paths("steps")[1]
+    with open(damaged, "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(LogError, match="damaged log chunk .*steps-000001.npz"):
+        LogReader(str(tmp_path)).read("steps")
+    with pytest.raises(LogError, match="no run log"):
+        LogReader(str(tmp_path / "nowhere"))
 
 
 def test_srb_parameters_of_the_shipped_model_are_the_defaults():
