@@ -140,6 +140,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
               f"{'shared err mean/max':>20}")
     print(header)
     for batch in batch_sizes:
+        print(f"{batch:>6} compiling and timing …", end="\r", flush=True)
         key = jax.random.key(seed + batch)
         schedules = rollout_schedules(key, timers, batch, setup)
         qps = build(problem, schedules)
@@ -175,7 +176,8 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
               f"{row['iterations_median']:>6.0f}/{row['iterations_max']:<6d} "
               f"{row['osqp_iterations_median']:>10.0f} "
               f"{100 * row['cost_difference_to_osqp_median']:>8.2f}% "
-              f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:.2f}%")
+              f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:.2f}%",
+              flush=True)
     latency = control_loop_latency(setup)
     report["control_loop"] = latency
     print(f"control loop (batch 1, warm-started, build + solve): median "

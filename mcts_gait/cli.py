@@ -54,13 +54,20 @@ def _positive_float(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (and ``mcts-gait run --help`` for more)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _device_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", choices=("cpu", "gpu"), default=None,
                         help="JAX platform (default: JAX's choice)")
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mcts-gait", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="mcts-gait", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"mcts-gait {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
     bench = commands.add_parser("bench", help="benchmarks that print figures (and write JSON)")
@@ -133,16 +140,21 @@ def _select_device(device: str | None) -> None:
         import jax
         jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda"}[device])
         try:
-            jax.devices()
-        except RuntimeError as err:
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise UsageError(f"--device {device}: no such device here ({first})") from None
+            found = jax.devices()
+        except Exception as err:     # JAX raises RuntimeError, or a bare AssertionError
+            text = str(err).strip().splitlines()
+            found, reason = [], text[0] if text else "JAX found no such backend"
+        else:
+            reason = f"JAX found {found[0].platform}"
+        if not found or (device == "gpu" and found[0].platform != "gpu"):
+            raise UsageError(f"--device {device}: no such device here ({reason})")
 
 
-def check_output_folder(path: str) -> None:
-    """Raises UsageError unless ``path`` is (or can be made) a writable folder."""
+def check_output_folder(path: str, option: str = "--out") -> None:
+    """Raises UsageError (naming ``option``) unless ``path`` is, or can be made, a writable
+    folder."""
     if os.path.exists(path) and not os.path.isdir(path):
-        raise UsageError(f"--out {path}: exists and is not a folder")
+        raise UsageError(f"{option} {path}: exists and is not a folder")
     try:
         os.makedirs(path, exist_ok=True)
         probe = os.path.join(path, f".write-test-{os.getpid()}")
@@ -150,7 +162,7 @@ def check_output_folder(path: str) -> None:
             pass
         os.remove(probe)
     except OSError as err:
-        raise UsageError(f"--out {path}: cannot write there ({err.strerror})") from None
+        raise UsageError(f"{option} {path}: cannot write there ({err.strerror})") from None
 
 
 def _check_run_inputs(args) -> None:
@@ -248,13 +260,14 @@ def _dispatch(args) -> int:
         else:
             args.setup = None
         if args.json:
-            check_output_folder(os.path.dirname(os.path.abspath(args.json)))
-        if args.benchmark == "qp":
-            from mcts_gait import bench_qp
-            bench_qp.main(args)
-        else:
-            from mcts_gait import bench_planner
-            bench_planner.main(args)
+            check_output_folder(os.path.dirname(os.path.abspath(args.json)), "--json")
+        with exit_on_interrupt(f"during bench {args.benchmark}"):
+            if args.benchmark == "qp":
+                from mcts_gait import bench_qp
+                bench_qp.main(args)
+            else:
+                from mcts_gait import bench_planner
+                bench_planner.main(args)
         return 0
     except ConfigError as err:
         raise UsageError(str(err)) from None

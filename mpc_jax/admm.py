@@ -279,13 +279,13 @@ def _canonicalise(P, q, A, l, u, warm_start):
             if w is None and name == "y":
                 continue
             w = jnp.asarray(w, dtype)
+            if w.ndim < 1 or w.shape[-1] != size:
+                raise ValueError(f"warm_start {name} must have shape [..., {size}], got {w.shape}")
             try:
                 np.broadcast_shapes(w.shape, batch_shape + (size,))
             except ValueError:
                 raise ValueError(f"warm_start {name} must broadcast to {batch_shape + (size,)}, "
                                  f"got {w.shape}") from None
-            if w.ndim < 1 or w.shape[-1] != size:
-                raise ValueError(f"warm_start {name} must have shape [..., {size}], got {w.shape}")
             w = last(w, (size,))
             if name == "x":
                 x0 = w

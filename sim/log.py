@@ -1,11 +1,10 @@
 """The run log, streamed to disk in chunks so that a run's memory does not grow with its length.
 
 A run writes a folder (``runs/latest/log``) of *streams*, each a sequence of chunk files
-``<stream>-<index:06d>.npz`` holding a fixed number of records, written atomically (temp file +
-rename) as soon as a chunk is full, plus ``summary.json`` (rewritten at every flush and at the end).
-A run that dies leaves every full chunk readable; one that ends or is interrupted also flushes its
-last, partial chunk. Memory: one chunk of each stream (1,000 physics steps ≈ 90 kB), whatever the
-run's length.
+``<stream>-<index:06d>.npz``, written atomically (temp file + rename), plus ``summary.json``. Every
+``flush_seconds`` of simulated time (10 s) all streams go to disk and the summary is rewritten, so
+a run that dies loses at most that much; one that ends or is interrupted flushes everything.
+Memory: one chunk buffer per stream (10,000 physics steps ≈ 0.6 MB), whatever the run's length.
 
 Streams (schema version 1; times are simulated seconds):
 - ``steps`` (one record per physics step): time, com [3], velocity [3] (CoM, world), euler [3],
@@ -16,7 +15,7 @@ Streams (schema version 1; times are simulated seconds):
 - ``plans`` (one per plan): time, seconds (wall), expansions, status (``mcts_jax.search.Status``),
   fallback (replaced by the last valid plan or a trot), finite (cost finite).
 - ``pushes`` (one per push): time (start).
-- ``health`` (one per flush of ``steps``): time, rss_mb (resident memory now), max_rss_mb.
+- ``health`` (one per simulated second): time, rss_mb (resident memory now), max_rss_mb.
 """
 
 from __future__ import annotations
@@ -31,8 +30,7 @@ from collections.abc import Iterator
 import numpy as np
 
 SCHEMA_VERSION = 1
-CHUNK_STEPS = 1000
-CHUNK_EVENTS = 1000
+FLUSH_SECONDS = 10.0
 
 STREAMS: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
     "steps": {"time": ((), np.float64), "com": ((3,), np.float32),
@@ -81,16 +79,14 @@ class _Stream:
                         for field, (shape, dtype) in STREAMS[name].items()}
         self.count = self.chunks = self.records = 0
 
-    def append(self, values: dict) -> bool:
-        """Adds one record; returns True when it filled the chunk (then written)."""
+    def append(self, values: dict) -> None:
+        """Adds one record; a full buffer is written at once."""
         for field, buffer in self.buffers.items():
             buffer[self.count] = values[field]
         self.count += 1
         self.records += 1
         if self.count == self.size:
             self.flush()
-            return True
-        return False
 
     def flush(self) -> None:
         if self.count == 0:
@@ -105,40 +101,58 @@ class _Stream:
 class LogWriter:
     """Streams a run's records into ``folder`` (created; an old log there is removed).
 
-    Use as a context manager, or call :meth:`close`; ``summary`` holds the run's scalars
-    (``fell``, ``fall_time``, ``interrupted``, …), written with the log.
+    Args:
+      folder: the log folder.
+      timestep: the physics step [s] (sizes the ``steps`` buffer).
+      flush_seconds: simulated time between flushes of every stream [s].
+      capacity: records per buffer of the event streams (a full buffer is flushed early).
+
+    Call :meth:`close` at the end, with the run's scalars (``fell``, ``interrupted``, …) for
+    ``summary.json``.
     """
 
-    def __init__(self, folder: str, chunk_steps: int = CHUNK_STEPS,
-                 chunk_events: int = CHUNK_EVENTS):
+    def __init__(self, folder: str, timestep: float = 0.001,
+                 flush_seconds: float = FLUSH_SECONDS, capacity: int = 4096):
         os.makedirs(folder, exist_ok=True)
         for old in glob.glob(os.path.join(folder, "*.npz")) + glob.glob(
                 os.path.join(folder, "summary.json")):
             os.remove(old)
-        self.folder = folder
-        self.streams = {name: _Stream(folder, name, chunk_steps if name == "steps"
-                                      else chunk_events) for name in STREAMS}
+        self.folder, self.flush_seconds = folder, flush_seconds
+        steps = max(1, int(round(flush_seconds / timestep))) + 1
+        self.streams = {name: _Stream(folder, name, steps if name == "steps" else capacity)
+                        for name in STREAMS}
         self.summary: dict = {"schema_version": SCHEMA_VERSION, "complete": False}
+        self._next_flush = self._next_health = None
         self._write_summary()
 
     def step(self, **values) -> None:
         """One physics step's record (fields of the ``steps`` stream)."""
-        if self.streams["steps"].append(values):
-            now, peak = memory_mb()
-            self.streams["health"].append({"time": values["time"], "rss_mb": now,
-                                           "max_rss_mb": peak})
-            self._write_summary()
+        now = float(values["time"])
+        if self._next_flush is None:
+            self._next_flush, self._next_health = now + self.flush_seconds, now
+        if now >= self._next_flush - 1e-9:
+            self.flush()
+            self._next_flush += self.flush_seconds
+        if now >= self._next_health - 1e-9:
+            rss, peak = memory_mb()
+            self.streams["health"].append({"time": now, "rss_mb": rss, "max_rss_mb": peak})
+            self._next_health += 1.0
+        self.streams["steps"].append(values)
 
     def event(self, stream: str, **values) -> None:
         """One record of the ``mpc``, ``plans`` or ``pushes`` stream."""
         self.streams[stream].append(values)
 
-    def close(self, **summary) -> None:
-        """Flushes every stream and writes the final summary (``complete: true``)."""
+    def flush(self) -> None:
+        """Writes every stream's buffered records and the summary."""
         for stream in self.streams.values():
             stream.flush()
-        self.summary.update(summary, complete=True)
         self._write_summary()
+
+    def close(self, **summary) -> None:
+        """Flushes every stream and writes the final summary (``complete: true``)."""
+        self.summary.update(summary, complete=True)
+        self.flush()
 
     def _write_summary(self) -> None:
         self.summary["records"] = {name: s.records for name, s in self.streams.items()}

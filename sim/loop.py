@@ -134,7 +134,7 @@ class Simulation:
         commands = {False: ((0.0, 0.0, 0.0), Command.create(height=height)),
                     True: ((cfg.forward, cfg.lateral, cfg.yaw_rate),
                            Command.create(cfg.forward, cfg.lateral, cfg.yaw_rate, height))}
-        writer = LogWriter(log_dir)
+        writer = LogWriter(log_dir, cfg.timestep)
         start_wall = time.perf_counter()
         try:
             for step in range(steps):

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from osqp.interface import OSQPException
 
 from mpc_jax import admm
 from mpc_jax.reference_solvers import clarabel_solve, osqp_solve
@@ -91,6 +92,49 @@ def test_non_finite_input_and_crossed_bounds_give_statuses():
         "non_finite_input", "non_finite_input", "primal_infeasible", "solved"]
     assert np.all(np.isfinite(np.asarray(sol.x)))
     assert np.all(np.isfinite(np.asarray(sol.y)))
+
+
+def test_non_convex_cost_is_detected_with_finite_outputs():
+    """P with a negative eigenvalue: the KKT factorisation fails, as OSQP reports non-convex."""
+    rng = np.random.default_rng(5)
+    P, q, A, l, u = stack([random_feasible_qp(rng, 6, 8) for _ in range(3)])
+    P[1] -= 50.0 * np.eye(6)                          # far from positive semidefinite
+    sol = admm.solve(P, q, A, l, u)
+    assert admm.status_name(sol.status).tolist() == ["solved", "non_convex", "solved"]
+    assert int(sol.iterations[1]) == 0
+    for field in (sol.x, sol.y, sol.z, sol.objective, sol.prim_res, sol.dual_res):
+        assert np.all(np.isfinite(np.asarray(field)))
+    with pytest.raises(OSQPException) as refused:     # OSQP_NONCVX_ERROR at its setup
+        osqp_solve(P[1], q[1], A[1], l[1], u[1])
+    assert refused.value.args[0] == 4
+    shared = admm.solve(P[1], q, A[1], l, u)          # shared P and A: the whole batch
+    assert admm.status_name(shared.status).tolist() == ["non_convex"] * 3
+    assert np.all(np.isfinite(np.asarray(shared.x)))
+
+
+def test_non_finite_warm_start_starts_cold_and_wrong_shapes_are_errors():
+    rng = np.random.default_rng(6)
+    P, q, A, l, u = stack([random_feasible_qp(rng, 5, 4) for _ in range(3)])
+    cold = admm.solve(P, q, A, l, u)
+    x0 = np.asarray(cold.x).copy()
+    x0[1, 0] = np.nan
+    y0 = np.asarray(cold.y).copy()
+    y0[2, 1] = np.inf
+    warm = admm.solve(P, q, A, l, u, warm_start=(x0, y0))
+    assert np.all(np.asarray(warm.status) == admm.Status.SOLVED)
+    assert np.all(np.isfinite(np.asarray(warm.x)))
+    # Problems 1 and 2 ran exactly as the cold solve; problem 0 started at its solution.
+    np.testing.assert_array_equal(warm.iterations[1:], cold.iterations[1:])
+    np.testing.assert_allclose(warm.x[1:], cold.x[1:], rtol=1e-6, atol=1e-7)
+    assert int(warm.iterations[0]) < int(cold.iterations[0])
+    with pytest.raises(ValueError, match=r"warm_start x must have shape \[\.\.\., 5\]"):
+        admm.solve(P, q, A, l, u, warm_start=(x0[:, :4], None))
+    with pytest.raises(ValueError, match="warm_start y must broadcast"):
+        admm.solve(P, q, A, l, u, warm_start=(x0, y0[:2]))
+    with pytest.raises(ValueError, match="warm_start must be a pair"):
+        admm.solve(P, q, A, l, u, warm_start=x0)
+    with pytest.raises(ValueError, match="q must be an array, got None"):
+        admm.solve(P, None, A, l, u)
 
 
 def test_shape_errors_are_explicit():

@@ -155,6 +155,30 @@ def test_invalid_root_fails_with_a_finite_plan():
     np.testing.assert_array_equal(result.sequence, np.broadcast_to(root.timers.contact, (3, 4)))
 
 
+@pytest.mark.parametrize("field, value", [("swing_time", np.nan), ("stance_time", np.inf),
+                                          ("swing_time", -0.08), ("stance_time", -1.0)])
+def test_non_finite_or_negative_timers_fail_the_root(field, value):
+    root = roots(1, seed=6)[0]
+    leg = int(np.argmin(root.timers.contact)) if field == "swing_time" else int(
+        np.argmax(root.timers.contact))
+    timers = root.timers._replace(**{field: getattr(root.timers, field).at[leg].set(value)})
+    result = search.plan(jax.random.key(0), root._replace(timers=timers), config=CONFIG,
+                         setup=SETUP)
+    assert int(result.status) == search.Status.FAILED and int(result.expansions) == 0
+
+
+def test_root_of_the_wrong_shape_names_the_field():
+    root = roots(1, seed=6)[0]
+    three_legs = root._replace(timers=root.timers._replace(
+        swing_time=root.timers.swing_time[:3]))
+    with pytest.raises(ValueError, match=r"root.timers.swing_time must have shape \[\.\.\., 4\], "
+                                         r"got \[3\]"):
+        search.plan(jax.random.key(0), three_legs, config=CONFIG, setup=SETUP)
+    short = root._replace(problem=root.problem._replace(reference=root.problem.reference[:3]))
+    with pytest.raises(ValueError, match=r"root.problem.reference must have shape \[\.\.\., 7, 12\]"):
+        search.plan_with_budget(jax.random.key(0), short, config=CONFIG, setup=SETUP)
+
+
 def test_budget_mode_stops_in_time_and_returns_a_plan():
     root = roots(1, seed=7)[0]
     search.plan_with_budget(jax.random.key(0), root, config=CONFIG, setup=SETUP, budget=10.0)

@@ -143,10 +143,10 @@ def test_swing_trajectory_is_smooth_and_reaches_its_apex():
                                    atol=1e-4)
 
 
-def _synthetic_log(folder, time, lateral, push_times, chunk_steps=700):
+def _synthetic_log(folder, time, lateral, push_times, flush_seconds=0.7):
     """A log of a robot standing still but for a lateral velocity profile, written through the
     writer (small chunks, so that windows cross chunk boundaries)."""
-    writer = LogWriter(str(folder), chunk_steps=chunk_steps, chunk_events=3)
+    writer = LogWriter(str(folder), 0.001, flush_seconds=flush_seconds, capacity=2)
     pushes = list(push_times)
     for t, v in zip(time, lateral, strict=True):
         if pushes and t >= pushes[0]:
@@ -248,3 +248,24 @@ def test_bad_config_and_bad_model_are_clear_errors(tmp_path, capsys):
     broken.write_text("<mujoco><worldbody><body></mujoco>")
     with pytest.raises(robot.ModelError, match="cannot load the robot model"):
         robot.load_spec(broken)
+
+
+def test_run_memory_does_not_grow_with_its_length_and_the_log_does_on_disk(trot_run, tmp_path):
+    """Python-heap peak of a 1.5 s and a 3.5 s run (traced): the records are on disk, not in RAM."""
+    import tracemalloc
+    simulation, _ = trot_run
+    peaks, sizes = [], []
+    for duration in (1.5, 3.5):
+        config = dataclasses.replace(simulation.config, sim=dataclasses.replace(
+            simulation.config.sim, duration=duration))
+        short = loop.Simulation(config)
+        short._control, short._progress = simulation._control, simulation._progress  # compiled
+        folder = tmp_path / f"log{duration:g}"
+        tracemalloc.start()
+        log = short.run(str(folder))
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert log.summary["records"]["steps"] == round(duration / 0.001)
+        sizes.append(sum(os.path.getsize(p) for p in folder.iterdir()))
+    assert sizes[1] > 2.0 * sizes[0]                  # the log grows with the run, on disk …
+    assert peaks[1] - peaks[0] < 0.25 * peaks[0]      # … and the run's heap does not

@@ -1,0 +1,178 @@
+"""The command line: every bad input is one line on stderr and exit code 2, before anything is
+compiled; Ctrl-C is exit code 130 with one line, and a run interrupted mid-simulation writes
+what it simulated."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+
+import pytest
+
+import mcts_gait
+from mcts_gait import bench_planner, bench_qp, cli
+from sim import loop
+from sim.config import load_run_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture
+def no_compiling(monkeypatch):
+    """Fails the test if the command gets as far as compiling or benchmarking."""
+    def compiled(*args, **kwargs):
+        raise AssertionError("the command compiled before rejecting its input")
+    monkeypatch.setattr(loop.Simulation, "warm_up", compiled)
+    monkeypatch.setattr(bench_qp, "run", compiled)
+    monkeypatch.setattr(bench_planner, "run", compiled)
+
+
+def _binary_file(tmp_path):
+    path = tmp_path / "binary.yaml"
+    path.write_bytes(bytes(range(256)) * 8)
+    return str(path)
+
+
+def _plain_file(tmp_path):
+    path = tmp_path / "a_file"
+    path.write_text("x")
+    return str(path)
+
+
+BAD_INPUTS = [
+    # (arguments, a fragment of the one-line message); {file}/{binary} are made per test
+    (["run", "--duration", "0"], "must be longer than sim.settle_time"),
+    (["run", "--duration", "-3"], "must be longer than sim.settle_time"),
+    (["run", "--duration", "0.5"], "must be longer than sim.settle_time"),
+    (["run", "--set", "planner.rollouts=0"], "planner.rollouts = 0 means scoring nodes by a "
+                                             "value function"),
+    (["run", "--set", "planner.tree_dt=0"], "tree_dt must be positive"),
+    (["run", "--set", "sim.timestep=-0.001"], "sim.timestep must be positive"),
+    (["run", "--set", "mpc.horizon=10"], "the planner's horizon (0.64 s) must equal the MPC's"),
+    (["run", "--set", "mpc.dt=0.03"], "must be a multiple of the MPC step"),
+    (["run", "--set", "sim.push.interval=0.05"], "push.interval (0.05 s) must be longer"),
+    (["run", "--config", "{binary}"], "not a YAML text file"),
+    (["run", "--config", "nowhere.yaml"], "config file not found: nowhere.yaml"),
+    (["run", "--out", "{file}"], "exists and is not a folder"),
+    (["run", "--out", "{file}/below"], "cannot write there"),
+    (["run", "--viewer"], "--viewer needs a display"),
+    (["run", "--seed", "-1"], "--seed: must be an integer ≥ 0"),
+    (["run", "--set", "model=nowhere/robot.xml"], "robot model not found: {cwd}/nowhere/robot.xml"),
+    (["bench", "qp", "--batch", "0"], "--batch: must be at least 1, got 0"),
+    (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
+    (["bench", "qp", "--config", "{binary}"], "not a YAML text file"),
+    (["bench", "planner", "--budget", "0"], "--budget: must be positive"),
+    (["bench", "planner", "--json", "{file}/out.json"], "--json {file}: exists and is not a"),
+    (["bench", "soak", "--duration", "-1"], "--duration: must be positive"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_code_2_before_compiling(argv, message, tmp_path,
+                                                                monkeypatch, capsys,
+                                                                no_compiling):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    values = {"file": _plain_file(tmp_path), "binary": _binary_file(tmp_path),
+              "cwd": str(tmp_path)}
+    argv = [a.format(**values) for a in argv]
+    assert cli.main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert message.format(**values) in lines[0]
+    assert lines[0].startswith("mcts-gait")
+
+
+def test_video_without_the_extra_is_a_clear_error(monkeypatch, capsys, no_compiling, tmp_path):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)        # import fails
+    assert cli.main(["run", "--video", "--out", str(tmp_path)]) == 2
+    assert "--video needs imageio with ffmpeg" in capsys.readouterr().err
+
+
+def test_gpu_on_a_machine_without_one_is_a_clear_error():
+    # A fresh process: this one's JAX has chosen its platform already.
+    result = subprocess.run([sys.executable, "-m", "mcts_gait.cli", "run", "--device", "gpu",
+                             "--duration", "0"], capture_output=True, text=True, timeout=120)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    if "settle_time" in lines[0]:               # the device exists: the next check spoke
+        pytest.skip("this machine has a GPU")
+    assert "mcts-gait run: --device gpu: no such device here" in lines[0]
+
+
+def test_version(capsys):
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"mcts-gait {mcts_gait.__version__}"
+
+
+def test_shipped_configs_are_found_by_name_and_are_package_data():
+    assert load_run_config("demo") == load_run_config()
+    assert {"demo", "mpc"} <= set(mcts_gait.shipped_configs())
+    with open(os.path.join(ROOT, "pyproject.toml")) as f:
+        assert 'mcts_gait = ["configs/*.yaml"]' in f.read()
+
+
+def test_a_wheel_ships_the_configs(tmp_path):
+    """A non-editable install finds demo.yaml: the wheel holds the configs."""
+    result = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q",
+                             "-w", str(tmp_path), ROOT],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (wheel,) = [p for p in os.listdir(tmp_path) if p.endswith(".whl")]
+    names = zipfile.ZipFile(tmp_path / wheel).namelist()
+    assert "mcts_gait/configs/demo.yaml" in names and "mcts_gait/configs/mpc.yaml" in names
+    assert "sim/assets/aliengo.xml" in names
+
+
+def _start_run(tmp_path, *extra):
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-u", "-m", "mcts_gait.cli", "run", "--planner", "trot",
+         "--out", str(out), "--no-progress", "--set", "sim.push.force=0", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    return process, out
+
+
+def _wait_for_line(process, fragment: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = process.stdout.readline()
+        if fragment in line:
+            return
+        if not line and process.poll() is not None:
+            raise AssertionError(f"the run ended before printing {fragment!r}: "
+                                 f"{process.stderr.read()}")
+    raise AssertionError(f"no {fragment!r} within {timeout} s")
+
+
+def test_ctrl_c_mid_simulation_writes_the_partial_run(tmp_path):
+    process, out = _start_run(tmp_path, "--duration", "60")
+    _wait_for_line(process, "compiled in", timeout=300)
+    time.sleep(3.0)                                 # a few simulated seconds
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    with open(out / "metrics.json") as f:
+        result = json.load(f)
+    assert result["interrupted"] and 0.5 < result["duration"] < 60
+    assert "INTERRUPTED" in stdout
+    assert os.path.getsize(out / "gait.png") > 10_000
+    assert "Traceback" not in stderr
+
+
+def test_ctrl_c_while_compiling_exits_at_once_with_130(tmp_path):
+    process, _ = _start_run(tmp_path, "--duration", "5")
+    _wait_for_line(process, "compiling", timeout=120)
+    time.sleep(1.0)                                 # inside XLA's compilation
+    process.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert stderr.strip().splitlines()[-1] == "interrupted while compiling the controller"
+    assert time.monotonic() - start < 30          # not after the compilation (a hang guard)
