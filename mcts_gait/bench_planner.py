@@ -143,7 +143,7 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         for name, case_config, use_value in cases(config):
             if name[0] not in which:
                 continue
-            print(f"{name:<20} {root_name:<8} compiling and timing …", end="\r", flush=True)
+            print(f"{name:<20} {root_name:<8} … compiling and timing", flush=True)
             row = run_case(name, case_config, use_value, setup, root, repeats, budget)
             row["root"] = root_name
             report["cases"].append(row)

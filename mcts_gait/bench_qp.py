@@ -120,6 +120,55 @@ def control_loop_latency(setup: MPCSetup, ticks: int = 60) -> dict:
             "warm_iterations_median": float(np.median(iterations))}
 
 
+def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 0) -> dict:
+    """Where the time of one batch goes: setup (scaling + factorisation), per-iteration time,
+    and the time lost to stragglers (the batch runs until its slowest problem stops).
+
+    Timed with fixed iteration counts (tolerances that never trigger, ρ fixed): the setup is the
+    intercept and the per-iteration time the slope of time against iterations."""
+    problem, timers = walking_root(setup)
+    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+    qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
+        problem, schedules)
+    settings = dataclasses.asdict(setup.solver)
+
+    def fixed(iterations):
+        fixed_settings = dict(settings, max_iter=iterations, eps_abs=1e-12, eps_rel=1e-12,
+                              eps_prim_inf=1e-12, eps_dual_inf=1e-12, adaptive_rho=False,
+                              tail_fraction=0.0)
+        fn = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **fixed_settings).x)
+        return median_time(fn, qps, repeats=repeats)
+
+    check = setup.solver.check_termination
+    low, high = check, check * 11
+    t_low, t_high = fixed(low), fixed(high)
+    per_iteration = max(t_high - t_low, 0.0) / (high - low)
+    setup_time = max(t_low - low * per_iteration, 0.0)
+    solve = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
+    total = median_time(solve, qps, repeats=repeats)
+    solution = solve(qps)
+    iterations = np.asarray(solution.iterations)
+    at_median = setup_time + float(np.median(iterations)) * per_iteration
+    return {"batch": batch, "solve_ms": 1e3 * total, "setup_ms": 1e3 * setup_time,
+            "per_iteration_us": 1e6 * per_iteration,
+            "iterations_median": float(np.median(iterations)),
+            "iterations_p99": float(np.percentile(iterations, 99)),
+            "iterations_max": int(iterations.max()),
+            "ms_if_all_stopped_at_median": 1e3 * at_median,
+            "straggler_share": max(total - at_median, 0.0) / total,
+            "setup_share": setup_time / total}
+
+
+def print_breakdown(row: dict) -> None:
+    print(f"one batch of {row['batch']}: {row['solve_ms']:.2f} ms = setup (scaling + "
+          f"factorisation) {row['setup_ms']:.2f} ms ({100 * row['setup_share']:.0f} %) + "
+          f"iterations at {row['per_iteration_us']:.1f} µs each (median "
+          f"{row['iterations_median']:.0f}, p99 {row['iterations_p99']:.0f}, max "
+          f"{row['iterations_max']}); stopped at the median it would take "
+          f"{row['ms_if_all_stopped_at_median']:.2f} ms (stragglers "
+          f"{100 * row['straggler_share']:.0f} %)", flush=True)
+
+
 def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 480,
         exact_count: int = 480, setup: MPCSetup | None = None, seed: int = 0) -> dict:
     """Runs the benchmark; returns the figures (also printed)."""
@@ -140,7 +189,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
               f"{'shared err mean/max':>20}")
     print(header)
     for batch in batch_sizes:
-        print(f"{batch:>6} compiling and timing …", end="\r", flush=True)
+        print(f"{batch:>6} … compiling and timing", flush=True)
         key = jax.random.key(seed + batch)
         schedules = rollout_schedules(key, timers, batch, setup)
         qps = build(problem, schedules)

@@ -1,5 +1,5 @@
 """The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``bench qp``, ``bench planner``,
-``bench soak``.
+``bench all`` (every GPU figure in one process), ``bench soak`` (long runs).
 
 Everything a user passes is checked before JAX compiles anything: a bad value ends the command
 with one line on stderr and exit code 2. Ctrl-C ends it with one line and exit code 130: at once
@@ -97,6 +97,22 @@ def _parser() -> argparse.ArgumentParser:
                          help="a: vanilla M=120, b: M=5, c: hybrid M=5 + MLP")
     planner.add_argument("--roots", nargs="+", default=["walking", "pushed"],
                          choices=["walking", "pushed"])
+    every = which.add_parser("all", help="every benchmark in one process (for a GPU call)")
+    _device_argument(every)
+    every.add_argument("--out", default=os.path.join("out", "bench"),
+                       help="folder of the JSON files (default: out/bench)")
+    every.add_argument("--config", metavar="YAML",
+                       help="robot/mpc/solver config (default: built-in)")
+    every.add_argument("--batch", type=_positive_int, nargs="+",
+                       help="QP batch sizes (default: 1 120 1920 30720 122880 on a GPU, "
+                            "1 120 1920 7680 on a CPU)")
+    every.add_argument("--repeats", type=_positive_int, default=5,
+                       help="timed repeats per QP batch")
+    every.add_argument("--osqp-count", type=_positive_int, default=200)
+    every.add_argument("--exact-count", type=_positive_int, default=200)
+    every.add_argument("--planner-repeats", type=_positive_int, default=5)
+    every.add_argument("--budget", type=_positive_float, default=0.08)
+    every.add_argument("--cases", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
     soak.add_argument("--duration", type=_positive_float, default=600.0,
                       help="simulated seconds per run (default: 600)")
@@ -259,12 +275,17 @@ def _dispatch(args) -> int:
             args.setup = load_setup(config_path(args.config, default="mpc"))
         else:
             args.setup = None
-        if args.json:
+        if getattr(args, "json", None):
             check_output_folder(os.path.dirname(os.path.abspath(args.json)), "--json")
+        if args.benchmark == "all":
+            check_output_folder(args.out)
         with exit_on_interrupt(f"during bench {args.benchmark}"):
             if args.benchmark == "qp":
                 from mcts_gait import bench_qp
                 bench_qp.main(args)
+            elif args.benchmark == "all":
+                from mcts_gait import bench_all
+                bench_all.main(args)
             else:
                 from mcts_gait import bench_planner
                 bench_planner.main(args)
