@@ -41,6 +41,12 @@ def main(args) -> None:
                       osqp_count=args.osqp_count, exact_count=args.exact_count)
     qp["breakdown"] = bench_qp.breakdown(setup, 1920, repeats=args.repeats)
     bench_qp.print_breakdown(qp["breakdown"])
+    if gpu:        # fewer loop launches: the check interval's iterations unrolled
+        qp["breakdown_unrolled"] = bench_qp.breakdown(setup, 1920, repeats=args.repeats,
+                                                      unroll=True)
+        bench_qp.print_breakdown(qp["breakdown_unrolled"])
+    print("numerics of one batch of 1920 (the same QPs):", flush=True)
+    qp["numerics"] = bench_qp.numerics(setup, 1920)
     _write(args.out, "qp", qp)
     best = max(qp["batches"], key=lambda r: r["qps_per_s"])
     summary["qp_best"] = {"batch": best["batch"], "qps_per_s": best["qps_per_s"]}
@@ -48,12 +54,14 @@ def main(args) -> None:
     summary["qp_breakdown_1920"] = qp["breakdown"]
     print("== planner ==", flush=True)
     planner = bench_planner.run(repeats=args.planner_repeats, budget=args.budget, setup=setup,
-                                which=tuple(args.cases))
+                                which=tuple(args.cases), parallel=tuple(args.parallel),
+                                with_optimality=True)
     _write(args.out, "planner", planner)
     summary["planner"] = [{k: row[k] for k in ("case", "root", "plan_ms_median", "plan_ms_p95",
                                                "expansions_median", "converged_fraction",
                                                "budget_ms_p95", "budget_converged_fraction")}
                           for row in planner["cases"]]
+    summary["optimality"] = planner["optimality"]
     summary["seconds"] = time.perf_counter() - start
     _write(args.out, "summary", summary)
     print(f"\n== summary ({summary['device']}, {summary['seconds']:.0f} s) ==")

@@ -20,18 +20,40 @@ import numpy as np
 from flax import nnx
 
 from mcts_gait.bench_qp import median_time, walking_root
-from mcts_jax import contact, search, simulate, value
+from mcts_jax import contact, exhaustive, search, simulate, value
 from mpc_jax.mpc import MPCSetup
 from train.model import ValueNetwork, value_function
 
 PUSH_VELOCITY = 0.6
 
 
-def cases(config: search.PlannerConfig):
-    """(name, planner config, use the value network) of the three benchmarked planners."""
-    return [("a vanilla M=120", dataclasses.replace(config, rollouts=120), False),
-            ("b M=5", dataclasses.replace(config, rollouts=5), False),
-            ("c hybrid M=5 + MLP", dataclasses.replace(config, rollouts=5), True)]
+def cases(config: search.PlannerConfig, parallel: tuple[int, ...] = (1,)):
+    """(name, planner config, use the value network) of the benchmarked planners: vanilla
+    (one case per number K of parallel expansions), M = 5 and hybrid."""
+    vanilla = [(f"a vanilla M=120{f' K={k}' if k > 1 else ''}", dataclasses.replace(
+        config, rollouts=120, parallel_expansions=k,
+        capacity=max(config.capacity, 1 + 16 * k)), False) for k in parallel]
+    return vanilla + [("b M=5", dataclasses.replace(config, rollouts=5), False),
+                      ("c hybrid M=5 + MLP", dataclasses.replace(config, rollouts=5), True)]
+
+
+def optimality(setup: MPCSetup, parallel: tuple[int, ...], count: int = 20) -> list[dict]:
+    """The exhaustive-enumeration check of the tests (depth 3, M = 120, 20 seeded roots) for
+    each K of parallel expansions."""
+    small = dataclasses.replace(setup, mpc=dataclasses.replace(setup.mpc, horizon=6))
+    rng = np.random.default_rng(0)
+    roots = [exhaustive.random_root(rng, small) for _ in range(count)]
+    rows = []
+    for k in parallel:
+        config = search.PlannerConfig(horizon=0.24, rollouts=120, parallel_expansions=k,
+                                      capacity=1024)
+        row = {"parallel_expansions": k, **exhaustive.optimality(roots, config, small)}
+        rows.append(row)
+        print(f"optimality K={k}: {row['good']}/{row['roots']} good (within 5 %: "
+              f"{row['within_5_percent']}, best 5 %: {row['in_best_5_percent']}), cost/optimum "
+              f"median {row['cost_over_optimum_median']:.3f} max "
+              f"{row['cost_over_optimum_max']:.2f}", flush=True)
+    return rows
 
 
 def _rollout_seconds(root: search.Root, config: search.PlannerConfig, setup: MPCSetup,
@@ -126,7 +148,8 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
 
 def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
-        roots: tuple[str, ...] = ("walking", "pushed")) -> dict:
+        roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
+        with_optimality: bool = False) -> dict:
     setup = MPCSetup() if setup is None else setup
     config = search.PlannerConfig() if config is None else config
     device = jax.devices()[0]
@@ -140,7 +163,7 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
     for root_name in roots:
         problem, timers = walking_root(setup, PUSH_VELOCITY if root_name == "pushed" else 0.0)
         root = search.Root(problem, timers)
-        for name, case_config, use_value in cases(config):
+        for name, case_config, use_value in cases(config, parallel):
             if name[0] not in which:
                 continue
             print(f"{name:<20} {root_name:<8} … compiling and timing", flush=True)
@@ -156,13 +179,16 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
                   f"{row['budget_converged_fraction']:>5.2f} "
                   f"{row['budget_expansions_median']:>4.0f} "
                   f"{100 * row['budget_rollout_node_fraction']:>7.0f}%", flush=True)
+    if with_optimality:
+        report["optimality"] = optimality(setup, parallel)
     return report
 
 
 def main(args) -> None:
     setup = MPCSetup() if args.setup is None else args.setup
     report = run(repeats=args.repeats, budget=args.budget, setup=setup,
-                 which=tuple(args.cases), roots=tuple(args.roots))
+                 which=tuple(args.cases), roots=tuple(args.roots),
+                 parallel=tuple(args.parallel), with_optimality=args.optimality)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

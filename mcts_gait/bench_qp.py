@@ -120,17 +120,19 @@ def control_loop_latency(setup: MPCSetup, ticks: int = 60) -> dict:
             "warm_iterations_median": float(np.median(iterations))}
 
 
-def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 0) -> dict:
+def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 0,
+              **solver) -> dict:
     """Where the time of one batch goes: setup (scaling + factorisation), per-iteration time,
     and the time lost to stragglers (the batch runs until its slowest problem stops).
 
     Timed with fixed iteration counts (tolerances that never trigger, ρ fixed): the setup is the
-    intercept and the per-iteration time the slope of time against iterations."""
+    intercept and the per-iteration time the slope of time against iterations. ``solver``
+    overrides solver settings (e.g. ``unroll=True``)."""
     problem, timers = walking_root(setup)
     schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
     qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
         problem, schedules)
-    settings = dataclasses.asdict(setup.solver)
+    settings = dict(dataclasses.asdict(setup.solver), **solver)
 
     def fixed(iterations):
         fixed_settings = dict(settings, max_iter=iterations, eps_abs=1e-12, eps_rel=1e-12,
@@ -149,7 +151,7 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
     solution = solve(qps)
     iterations = np.asarray(solution.iterations)
     at_median = setup_time + float(np.median(iterations)) * per_iteration
-    return {"batch": batch, "solve_ms": 1e3 * total, "setup_ms": 1e3 * setup_time,
+    return {"batch": batch, "solver": solver, "solve_ms": 1e3 * total, "setup_ms": 1e3 * setup_time,
             "per_iteration_us": 1e6 * per_iteration,
             "iterations_median": float(np.median(iterations)),
             "iterations_p99": float(np.percentile(iterations, 99)),
@@ -159,8 +161,56 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
             "setup_share": setup_time / total}
 
 
+def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
+    """One batch solved in float32 on each platform at hand (the device, and the CPU) and in
+    float64 on the device: iterations, solved fraction and the tracking cost's difference to
+    float64's. Separates the device's arithmetic from the algorithm."""
+    problem, timers = walking_root(setup)
+    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+    qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
+        problem, schedules)
+    settings = dataclasses.asdict(setup.solver)
+
+    def solve_cost(qp):
+        solution = admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings)
+        return qp.cost(solution.x), solution.iterations, solution.status
+
+    def row(name, result, reference):
+        cost, iterations, status = (np.asarray(a) for a in result)
+        difference = np.abs(cost - reference) / np.abs(reference)
+        return {"run": name, "iterations_median": float(np.median(iterations)),
+                "iterations_max": int(iterations.max()),
+                "solved_fraction": float(np.mean(status == admm.Status.SOLVED)),
+                "cost_difference_to_float64_median": float(np.median(difference)),
+                "cost_difference_to_float64_max": float(difference.max())}
+
+    host = np.asarray
+    with jax.enable_x64(True):
+        qps64 = jax.tree.map(lambda a: jnp.asarray(host(a), jnp.float64)
+                             if jnp.issubdtype(a.dtype, jnp.floating) else a, qps)
+        result64 = jax.jit(solve_cost)(qps64)
+        reference = host(result64[0])
+        rows = [row(f"{jax.devices()[0].platform} float64", result64, reference)]
+    devices = [jax.devices()[0]]
+    try:
+        if jax.devices()[0].platform != "cpu":
+            devices.append(jax.devices("cpu")[0])
+    except RuntimeError:
+        pass
+    for device in devices:
+        result = jax.jit(solve_cost)(jax.device_put(qps, device))
+        rows.append(row(f"{device.platform} float32", result, reference))
+    for r in rows:
+        print(f"  {r['run']:<14} iterations median {r['iterations_median']:.0f} max "
+              f"{r['iterations_max']:>5}, solved {100 * r['solved_fraction']:6.2f} %, P̃ vs "
+              f"float64 median {100 * r['cost_difference_to_float64_median']:.3f} % max "
+              f"{100 * r['cost_difference_to_float64_max']:.2f} %", flush=True)
+    return rows
+
+
 def print_breakdown(row: dict) -> None:
-    print(f"one batch of {row['batch']}: {row['solve_ms']:.2f} ms = setup (scaling + "
+    extra = "".join(f", {k}={v}" for k, v in row["solver"].items())
+    print(f"one batch of {row['batch']}{extra}: {row['solve_ms']:.2f} ms = setup (scaling + "
           f"factorisation) {row['setup_ms']:.2f} ms ({100 * row['setup_share']:.0f} %) + "
           f"iterations at {row['per_iteration_us']:.1f} µs each (median "
           f"{row['iterations_median']:.0f}, p99 {row['iterations_p99']:.0f}, max "

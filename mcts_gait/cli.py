@@ -97,6 +97,10 @@ def _parser() -> argparse.ArgumentParser:
                          help="a: vanilla M=120, b: M=5, c: hybrid M=5 + MLP")
     planner.add_argument("--roots", nargs="+", default=["walking", "pushed"],
                          choices=["walking", "pushed"])
+    planner.add_argument("--parallel", type=_positive_int, nargs="+", default=[1],
+                         help="K, parallel expansions of the vanilla case (e.g. 1 2 4 8)")
+    planner.add_argument("--optimality", action="store_true",
+                         help="also the exhaustive-search check for each K")
     every = which.add_parser("all", help="every benchmark in one process (for a GPU call)")
     _device_argument(every)
     every.add_argument("--out", default=os.path.join("out", "bench"),
@@ -113,6 +117,8 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--planner-repeats", type=_positive_int, default=5)
     every.add_argument("--budget", type=_positive_float, default=0.08)
     every.add_argument("--cases", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
+    every.add_argument("--parallel", type=_positive_int, nargs="+", default=[1, 2, 4, 8],
+                       help="K, parallel expansions of the vanilla case (default: 1 2 4 8)")
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
     soak.add_argument("--duration", type=_positive_float, default=600.0,
                       help="simulated seconds per run (default: 600)")
@@ -154,7 +160,7 @@ def _select_device(device: str | None) -> None:
     os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)
     if device is not None:
         import jax
-        jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda"}[device])
+        jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda,cpu"}[device])
         try:
             found = jax.devices()
         except Exception as err:     # JAX raises RuntimeError, or a bare AssertionError

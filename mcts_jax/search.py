@@ -68,6 +68,10 @@ class PlannerConfig:
       child_buckets: batch sizes (in children) the rollouts of an expansion are packed into;
         more sizes waste fewer QPs but compile more solves (under ``vmap`` every bucket runs,
         so batched planners should use (16,)).
+      parallel_expansions: K, nodes selected (with virtual loss) and expanded per search step,
+        all their rollouts one batched solve: K times fewer sequential steps for a GPU.
+      virtual_loss: the cost of a virtual visit, relative to the node's mean, added along a
+        selected path before the next of the K selections.
     """
 
     tree_dt: float = 0.08
@@ -82,6 +86,8 @@ class PlannerConfig:
     value_mix: float = 0.75
     rollout_max_iter: int = 50
     child_buckets: tuple[int, ...] = (4, 8, 16)
+    parallel_expansions: int = 1
+    virtual_loss: float = 1.0
 
     def __post_init__(self):
         if not self.tree_dt > 0:
@@ -102,6 +108,14 @@ class PlannerConfig:
         if not self.child_buckets or any(not 1 <= b <= contact.NUM_CONTACTS
                                          for b in self.child_buckets):
             raise ValueError(f"child_buckets must be sizes in [1, 16], got {self.child_buckets}")
+        if self.parallel_expansions < 1:
+            raise ValueError(f"parallel_expansions must be at least 1, got "
+                             f"{self.parallel_expansions}")
+        if self.capacity < 1 + self.parallel_expansions * contact.NUM_CONTACTS:
+            raise ValueError(f"capacity must hold the root and 16 children per parallel "
+                             f"expansion, got {self.capacity}")
+        if self.virtual_loss < 0:
+            raise ValueError(f"virtual_loss must be non-negative, got {self.virtual_loss}")
 
     @property
     def depth(self) -> int:
@@ -183,40 +197,82 @@ def select(tree: Tree, exploration: float) -> jax.Array:
     return jax.lax.while_loop(descend, lcb_child, jnp.asarray(Tree.ROOT_INDEX, jnp.int32))
 
 
-def expand(tree: Tree, node: jax.Array, key: jax.Array, root: Root, root_features: jax.Array,
-           value_params: Any, *, config: PlannerConfig, setup: MPCSetup,
-           value_fn: value.ValueFunction | None) -> tuple[Tree, jax.Array]:
-    """Adds and simulates every feasible child of ``node``, then backpropagates their costs.
+class Candidates(NamedTuple):
+    """The 16 candidate children of a node being expanded (add a leading axis for several).
 
-    Returns the tree and the number of QPs solved."""
+    Attributes:
+      feasible: [16] bool the timing rules allow the contact.
+      actions: [16] int32 contact index (infeasible slots repeat the first feasible one).
+      states: ContactState [16, 4] after the contact.
+      sequences: [16, H] int32 the children's paths (UNSET beyond their depth).
+      depth: [] int32 the node's depth.
+      path: [H] int32 the node's path.
+    """
+
+    feasible: jax.Array
+    actions: jax.Array
+    states: contact.ContactState
+    sequences: jax.Array
+    depth: jax.Array
+    path: jax.Array
+
+
+def candidates(tree: Tree, node: jax.Array, config: PlannerConfig) -> Candidates:
+    """The candidate children of ``node`` under the timing rules (expansion, first half)."""
     parent_state = jax.tree.map(lambda a: a[node], tree.state)
     feasible = contact.feasible_contacts(parent_state, config.timing)          # [16]
     actions = jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
-    # Infeasible slots repeat the first feasible contact (padding, with weight 0).
     padded = jnp.where(feasible, actions, jnp.argmax(feasible).astype(jnp.int32))
     states = jax.vmap(lambda a: contact.advance(parent_state, jnp.asarray(contact.CONTACTS)[a],
                                                 config.tree_dt))(padded)
-    depth = tree.depth[node]
-    path = tree.sequence[node]
+    depth, path = tree.depth[node], tree.sequence[node]
     sequences = path[None, :].repeat(contact.NUM_CONTACTS, 0)
     sequences = jax.vmap(lambda s, a: s.at[depth].set(a, mode="drop"))(sequences, padded)
+    return Candidates(feasible, padded, states, sequences, depth, path)
 
+
+def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root: Root,
+           root_features: jax.Array, value_params: Any, *, config: PlannerConfig,
+           setup: MPCSetup, value_fn: value.ValueFunction | None) -> tuple[Tree, jax.Array]:
+    """Adds and simulates every feasible child of the ``active`` ones of ``nodes`` [K] (all
+    their rollouts in one batched QP solve), then backpropagates their costs.
+
+    Returns the tree and the number of QPs solved."""
+    kids = jax.vmap(lambda n: candidates(tree, n, config))(nodes)               # [K, 16, …]
+    feasible = kids.feasible & active[:, None]
+    flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]),
+                        (feasible, kids.actions, kids.states, kids.sequences))
+    per_child = lambda a: jnp.repeat(a, contact.NUM_CONTACTS, axis=0)  # noqa: E731
     rollout_mean = completions = None
     qps = jnp.zeros((), jnp.int32)
     if config.rollouts > 0:
-        rollout_mean, completions, qps = _simulate_children(key, path, depth, feasible, padded,
-                                                            states, root, config, setup)
+        rollout_mean, completions, qps = _simulate_children(
+            key, per_child(kids.path), per_child(kids.depth), *flat, root, config, setup)
     value_cost = None
     if value_fn is not None:
-        value_cost = value_fn(value_params, value.node_features(root_features, sequences))
-        value_cost = value_cost.reshape(contact.NUM_CONTACTS).astype(jnp.float32)
+        value_cost = value_fn(value_params, value.node_features(root_features, flat[3]))
+        value_cost = value_cost.reshape(-1).astype(jnp.float32)
     if completions is None:
         # Without rollouts a node's completion continues its contact to the horizon.
         steps = jnp.arange(config.depth)
-        completions = jnp.where(steps[None] <= depth, sequences, padded[:, None])
+        completions = jnp.where(steps[None] <= per_child(kids.depth)[:, None], flat[3],
+                                flat[1][:, None])
     node_cost = value.mix(rollout_mean, value_cost, config.value_mix)
     node_cost = jnp.where(jnp.isfinite(node_cost), node_cost, jnp.finfo(jnp.float32).max / 1e6)
+    unflat = lambda a: None if a is None else a.reshape(  # noqa: E731
+        (nodes.shape[0], contact.NUM_CONTACTS) + a.shape[1:])
+    costs = (unflat(node_cost), unflat(rollout_mean), unflat(value_cost), unflat(completions))
+    for k in range(nodes.shape[0]):
+        one = jax.tree.map(lambda a, k=k: a[k], (kids, costs))
+        tree = jax.lax.cond(active[k], functools.partial(_add_children, node=nodes[k]),
+                            lambda tree, one: tree, tree, one)
+    return tree, qps
 
+
+def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
+    """Writes the scored candidate children of ``node`` into the tree and backpropagates."""
+    kids, (node_cost, rollout_mean, value_cost, completions) = one
+    feasible, actions = kids.feasible, jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
     count = jnp.sum(feasible)
     slots = jnp.where(feasible, tree.node_count + jnp.cumsum(feasible) - 1, tree.capacity)
     nan = jnp.full(contact.NUM_CONTACTS, jnp.nan, jnp.float32)
@@ -224,9 +280,10 @@ def expand(tree: Tree, node: jax.Array, key: jax.Array, root: Root, root_feature
         tree,
         parent=update(tree.parent, jnp.broadcast_to(node, slots.shape), slots),
         action=update(tree.action, actions, slots),
-        depth=update(tree.depth, jnp.broadcast_to(depth + 1, slots.shape), slots),
-        sequence=update(tree.sequence, sequences, slots),
-        state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state, states),
+        depth=update(tree.depth, jnp.broadcast_to(kids.depth + 1, slots.shape), slots),
+        sequence=update(tree.sequence, kids.sequences, slots),
+        state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state,
+                           kids.states),
         visits=update(tree.visits, jnp.ones_like(slots), slots),
         cost_sum=update(tree.cost_sum, node_cost, slots),
         rollout_cost=update(tree.rollout_cost, nan if rollout_mean is None else rollout_mean,
@@ -239,17 +296,20 @@ def expand(tree: Tree, node: jax.Array, key: jax.Array, root: Root, root_feature
         dead_end=tree.dead_end.at[node].set(count == 0),
         node_count=tree.node_count + count,
     )
-    return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, node_cost, 0.0))), qps
+    return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, node_cost, 0.0)))
 
 
-def _simulate_children(key, path, depth, feasible, actions, states, root, config, setup):
-    """(P̄ [16], cheapest completion [16, H], QPs solved) of the candidate children (slots of
+def _simulate_children(key, paths, depths, feasible, actions, states, sequences, root, config,
+                       setup):
+    """(P̄ [C], cheapest completion [C, H], QPs solved) of the C candidate children (slots of
     infeasible children: +inf and UNSET).
 
     Only the feasible children are simulated: they are packed first and the rollouts run in the
-    smallest batch of ``config.child_buckets`` × M that holds them (one compiled solve per bucket
-    size, chosen with ``lax.switch``).
+    smallest batch of ``config.child_buckets`` × M (times the expansions per step) that holds
+    them (one compiled solve per bucket size, chosen with ``lax.switch``).
     """
+    del sequences
+    total = feasible.shape[0]
     order = jnp.argsort(~feasible, stable=True)                 # the feasible children first
     count = jnp.sum(feasible)
     solver = dataclasses.replace(setup.solver, max_iter=config.rollout_max_iter)
@@ -258,7 +318,7 @@ def _simulate_children(key, path, depth, feasible, actions, states, root, config
         def run():
             chosen = order[:size]
             live = feasible[chosen]
-            full = simulate.complete(key, path, depth, actions[chosen],
+            full = simulate.complete(key, paths[chosen], depths[chosen], actions[chosen],
                                      jax.tree.map(lambda a: a[chosen], states), config.rollouts,
                                      config.tree_dt, config.timing)            # [size, M, H]
             weights = jnp.repeat(live.astype(jnp.float32), config.rollouts)
@@ -268,14 +328,15 @@ def _simulate_children(key, path, depth, feasible, actions, states, root, config
             totals = costs.total.reshape(size, config.rollouts)
             best = jnp.take_along_axis(full, jnp.argmin(totals, axis=1)[:, None, None],
                                        axis=1)[:, 0]
-            slots = jnp.where(live, chosen, contact.NUM_CONTACTS)
-            mean = jnp.full(contact.NUM_CONTACTS, jnp.inf, jnp.float32)
-            completion = jnp.full((contact.NUM_CONTACTS, config.depth), Tree.UNSET, jnp.int32)
+            slots = jnp.where(live, chosen, total)
+            mean = jnp.full(total, jnp.inf, jnp.float32)
+            completion = jnp.full((total, config.depth), Tree.UNSET, jnp.int32)
             return (mean.at[slots].set(jnp.mean(totals, axis=1), mode="drop"),
                     completion.at[slots].set(best, mode="drop"))
         return run
 
-    sizes = sorted(set(config.child_buckets) | {contact.NUM_CONTACTS})
+    per_step = total // contact.NUM_CONTACTS
+    sizes = sorted({b * per_step for b in config.child_buckets} | {total})
     index = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), count), len(sizes) - 1)
     mean, completion = jax.lax.switch(index, [bucket(s) for s in sizes])
     return mean, completion, jnp.asarray(sizes)[index] * config.rollouts
@@ -317,25 +378,47 @@ def best_sequence(tree: Tree) -> tuple[jax.Array, jax.Array]:
     return tree.completion[node], node
 
 
+def select_many(tree: Tree, count: int, exploration: float,
+                virtual_loss: float) -> jax.Array:
+    """[count] nodes to expand at once: each selection descends as :func:`select` on the tree
+    with a virtual visit of cost (1 + virtual_loss)·mean added along the paths chosen before it
+    (batched MCTS's virtual loss), so later selections look elsewhere. May repeat a node."""
+    nodes, virtual = [], tree
+    for _ in range(count):
+        node = select(virtual, exploration)
+        nodes.append(node)
+        loss = (1.0 + virtual_loss) * virtual.mean_cost()[node]
+        virtual = backpropagate(virtual, node, jnp.ones((), jnp.int32), loss)
+    return jnp.stack(nodes)
+
+
 def _search(search: _Search, root: Root, value_params: Any, max_expansions: int, *,
             config: PlannerConfig, setup: MPCSetup,
             value_fn: value.ValueFunction | None) -> _Search:
     """Runs the search loop for at most ``max_expansions`` more expansions (jittable)."""
     features = value.root_features(root.problem, root.timers)
     stop_at = jnp.minimum(search.expansions + max_expansions, config.max_expansions)
+    width = config.parallel_expansions
 
     def body(search):
-        node = select(search.tree, config.exploration)
-        terminal = search.tree.depth[node] >= config.depth
-        full = search.tree.node_count + contact.NUM_CONTACTS > search.tree.capacity
-        root_dead = search.tree.dead_end[Tree.ROOT_INDEX]
+        tree = search.tree
+        nodes = select_many(tree, width, config.exploration, config.virtual_loss)
+        terminal = tree.depth[nodes] >= config.depth
+        full = tree.node_count + width * contact.NUM_CONTACTS > tree.capacity
+        root_dead = tree.dead_end[Tree.ROOT_INDEX]
         status = jnp.where(root_dead, Status.FAILED, jnp.where(
-            terminal, Status.CONVERGED, jnp.where(full, Status.CAPPED, Status.RUNNING)))
+            terminal[0], Status.CONVERGED, jnp.where(full, Status.CAPPED, Status.RUNNING)))
+        # The first selection decides the status; later ones only add work: not terminal, not
+        # chosen before, and within the expansion caps.
+        repeated = jnp.any((nodes[:, None] == nodes[None, :]) & jnp.tri(width, k=-1, dtype=bool),
+                           axis=1)
+        room = jnp.minimum(stop_at, config.max_expansions) - search.expansions
+        active = (status == Status.RUNNING) & ~terminal & ~repeated & (jnp.arange(width) < room)
         key, sub = jax.random.split(search.key)
         tree, qps = jax.lax.cond(status == Status.RUNNING, lambda: expand(
-            search.tree, node, sub, root, features, value_params, config=config, setup=setup,
-            value_fn=value_fn), lambda: (search.tree, jnp.zeros((), jnp.int32)))
-        expansions = search.expansions + (status == Status.RUNNING)
+            tree, nodes, active, sub, root, features, value_params, config=config, setup=setup,
+            value_fn=value_fn), lambda: (tree, jnp.zeros((), jnp.int32)))
+        expansions = search.expansions + jnp.sum(active)
         status = jnp.where((status == Status.RUNNING) & (expansions >= config.max_expansions),
                            Status.CAPPED, status)
         return _Search(tree, key, expansions, status.astype(jnp.int32), search.qps + qps)

@@ -5,7 +5,7 @@ among the feasible ones, and costs the MPC tracking cost P̃ of that schedule (t
 solved) plus the swing-time cost. All rollouts of one expansion are one batched QP solve sharing
 P and A (``mpc_jax.condensed.build_shared_qps``).
 
-Swing-time cost (DESIGN.md decision 4). The paper's term λ Σ_l (T_sw_r − T_sw,l) drives each
+Swing-time cost. The paper's term λ Σ_l (T_sw_r − T_sw,l) drives each
 leg's swing time towards a reference; it is implemented as λ·|T_sw − T_sw_r| for every swing phase
 that ends (touchdown) inside the rollout, its duration counted from the swing's start (before the
 root for a leg already in swing), plus λ·max(0, T_sw − T_sw_r) for a swing still open at the
@@ -59,15 +59,15 @@ def swing_time_cost(sequence: jax.Array, root: contact.ContactState, tree_dt: fl
     return weight * (cost + overrun)
 
 
-def complete(key: jax.Array, path: jax.Array, depth: jax.Array, actions: jax.Array,
+def complete(key: jax.Array, paths: jax.Array, depths: jax.Array, actions: jax.Array,
              states: contact.ContactState, rollouts: int, tree_dt: float,
              rules: contact.TimingRules) -> jax.Array:
-    """Random completions of the sequences path + action for each candidate child.
+    """Random completions of the sequences path + action of each candidate child.
 
     Args:
       key: PRNG key.
-      path: [H] contact indices of the parent's path (first ``depth`` valid).
-      depth: [] the parent's depth d.
+      paths: [K, H] contact indices of each child's parent path (first ``depth`` valid).
+      depths: [K] the parents' depths d.
       actions: [K] the children's contacts (indices).
       states: ContactState [K, 4] of the children (after their contact).
       rollouts: M completions per child.
@@ -76,17 +76,19 @@ def complete(key: jax.Array, path: jax.Array, depth: jax.Array, actions: jax.Arr
     Returns:
       [K, M, H] int32 complete sequences (path, then the child's contact at d, then random).
     """
-    horizon = path.shape[0]
+    horizon = paths.shape[-1]
     steps = jnp.arange(horizon)
 
-    def one(key, action, state):
+    def one(key, path, depth, action, state):
         tail = contact.random_completion(key, state, horizon, tree_dt, rules)  # [H, 4]
         tail = contact.contact_index(tail)
         shifted = tail[jnp.clip(steps - depth - 1, 0, horizon - 1)]
         return jnp.where(steps < depth, path, jnp.where(steps == depth, action, shifted))
 
     keys = jax.random.split(key, (actions.shape[0], rollouts))
-    return jax.vmap(lambda ks, a, s: jax.vmap(lambda k: one(k, a, s))(ks))(keys, actions, states)
+    per_child = jax.vmap(lambda k, p, d, a, s: one(k, p, d, a, s), in_axes=(0, None, None, None,
+                                                                            None))
+    return jax.vmap(per_child)(keys, paths, depths, actions, states)
 
 
 def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequences: jax.Array,

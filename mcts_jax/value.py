@@ -1,6 +1,6 @@
 """Value-function input features of tree nodes and the hybrid node cost (paper Sec. IV).
 
-Features of a node n (DESIGN.md "VF input"), 30 + 4H values:
+Features of a node n (the paper's VF input, Sec. IV-B), 30 + 4H values:
 [z error (1), velocity error (3), orientation error (3), angular-rate error (3), feet w.r.t. the
 CoM (12), swing times (4), stance times (4), contact sequence to n (4·H, −1 padded)].
 Errors are measured − reference at the root; vectors are expressed in the heading (yaw) frame, so

@@ -23,14 +23,20 @@ force is m·g whatever the schedule), and the feet positions of the schedule (fe
 down move to their foothold, see ``mpc_jax.footholds``); the moment of the contact forces is
 taken at the reference pose (:func:`linear_model`). :func:`build_qp` is exact for one schedule.
 :func:`build_shared_qps` builds a batch of rollouts that share P and A (one factorisation for the
-whole batch, DESIGN.md decision 2): their response to the force deviations uses the batch's mean
+whole batch): their response to the force deviations uses the batch's mean
 stance-foot positions, everything else (drift, bounds, force reference) is per rollout. Its cost
 error against the exact per-rollout QPs is measured by ``mcts-gait bench qp``.
+
+Precision. Every function here builds its products at full float32 precision (``highest``):
+GPUs would otherwise use TF32 (about 1e-3 relative error per product), which the condensed
+matrices (products of N step matrices) and P̃ (a quadratic form plus a constant) amplify into
+percent-level cost errors.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -42,6 +48,15 @@ from mpc_jax.footholds import FootholdConfig, foot_positions
 from mpc_jax.robot import RobotParams
 
 ROWS_PER_FOOT = 5
+
+
+def full_precision(fn):
+    """``fn`` traced with float32 matrix products at full precision (see the module doc)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +144,7 @@ class QP(NamedTuple):
     constant: jax.Array
     offset: jax.Array
 
+    @full_precision
     def cost(self, solution_x: jax.Array) -> jax.Array:
         """P̃ of a solution ΔU [..., n]: the objective plus the constant."""
         P_x = (jnp.einsum("ij,...j->...i", self.P, solution_x) if self.P.ndim == 2
@@ -342,6 +358,7 @@ class Problem(NamedTuple):
     feet: jax.Array
 
 
+@full_precision
 def build_qp(problem: Problem, schedule: jax.Array, robot: RobotParams,
              config: MPCConfig, ground_height: jax.Array | float = 0.0) -> QP:
     """The exact condensed QP of one contact schedule [N, 4]."""
@@ -356,6 +373,7 @@ def build_qp(problem: Problem, schedule: jax.Array, robot: RobotParams,
     return QP(cost_matrix(prediction, config), q, A, l, u, constant, forces.reshape(-1))
 
 
+@full_precision
 def build_shared_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
                      config: MPCConfig, ground_height: jax.Array | float = 0.0,
                      weights: jax.Array | None = None) -> QP:

@@ -11,8 +11,7 @@ from mcts_jax import contact, search
 from mcts_jax.tree import Tree
 from mpc_jax.condensed import MPCConfig
 from mpc_jax.mpc import MPCSetup
-from tests.exhaustive import exact_costs, feasible_sequences
-from tests.roots import random_root
+from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 
 SETUP = MPCSetup(mpc=MPCConfig(horizon=6))                  # 0.24 s: tree depth 3 at 0.08 s
 CONFIG = search.PlannerConfig(horizon=0.24, rollouts=8, capacity=40, max_expansions=100)
@@ -27,9 +26,13 @@ def nodes(tree):
     return range(int(tree.node_count))
 
 
-def test_every_node_respects_the_timing_rules_and_its_parent():
+PARALLEL = dataclasses.replace(CONFIG, parallel_expansions=4, capacity=120)
+
+
+@pytest.mark.parametrize("config", [CONFIG, PARALLEL], ids=["K=1", "K=4"])
+def test_every_node_respects_the_timing_rules_and_its_parent(config):
     for i, root in enumerate(roots(3)):
-        result = search.plan(jax.random.key(i), root, config=CONFIG, setup=SETUP)
+        result = search.plan(jax.random.key(i), root, config=config, setup=SETUP)
         tree = jax.tree.map(np.asarray, result.tree)
         assert result.status in (search.Status.CONVERGED, search.Status.CAPPED)
         for n in nodes(tree):
@@ -55,8 +58,9 @@ def test_every_node_respects_the_timing_rules_and_its_parent():
             state = contact.advance(state, jnp.asarray(step), CONFIG.tree_dt)
 
 
-def test_backpropagated_means_equal_brute_force_recomputation():
-    result = search.plan(jax.random.key(4), roots(1, seed=1)[0], config=CONFIG, setup=SETUP)
+@pytest.mark.parametrize("config", [CONFIG, PARALLEL], ids=["K=1", "K=4"])
+def test_backpropagated_means_equal_brute_force_recomputation(config):
+    result = search.plan(jax.random.key(4), roots(1, seed=1)[0], config=config, setup=SETUP)
     tree = jax.tree.map(np.asarray, result.tree)
     count = int(tree.node_count)
     for n in range(count):
@@ -74,6 +78,20 @@ def _is_ancestor(tree, ancestor, node):
             return True
         node = int(tree.parent[node])
     return False
+
+
+def test_parallel_expansions_cut_the_sequential_steps():
+    """K = 4 expands distinct nodes per step (virtual loss): about K times fewer steps."""
+    root = roots(1, seed=5)[0]
+    config = dataclasses.replace(CONFIG, capacity=400)
+    one = search.plan(jax.random.key(0), root, config=config, setup=SETUP)
+    four = search.plan(jax.random.key(0), root, config=dataclasses.replace(
+        config, parallel_expansions=4), setup=SETUP)
+    tree = jax.tree.map(np.asarray, four.tree)
+    parents = tree.parent[1:int(tree.node_count)]
+    assert len(np.unique(parents)) == int(four.expansions)      # no node expanded twice
+    assert int(four.status) == search.Status.CONVERGED
+    assert int(four.expansions) >= int(one.expansions) / 2
 
 
 def test_tree_never_writes_past_its_capacity():
@@ -219,12 +237,4 @@ def test_planner_is_near_optimal_against_exhaustive_search():
     """Paper's settings (dt 0.08 s, M = 120) on depth-3 trees: within 5 % of the optimum or in
     the best 5 % of all feasible sequences on at least 18 of 20 random roots."""
     config = search.PlannerConfig(horizon=0.24, rollouts=120)
-    good = 0
-    for i, root in enumerate(roots(20, seed=0)):
-        sequences = feasible_sequences(root.timers, config)
-        costs = exact_costs(root, sequences, config, SETUP)
-        result = search.plan(jax.random.key(i), root, config=config, setup=SETUP)
-        chosen = np.asarray(contact.contact_index(result.sequence))
-        cost = costs[np.flatnonzero((sequences == chosen).all(1))[0]]
-        good += (cost <= 1.05 * costs.min()) or (np.mean(costs < cost) <= 0.05)
-    assert good >= 18
+    assert optimality(roots(20, seed=0), config, SETUP)["good"] >= 18
