@@ -2,9 +2,9 @@
 ``bench all`` (every GPU figure in one process), ``bench soak`` (long runs).
 
 Everything a user passes is checked before JAX compiles anything: a bad value ends the command
-with one line on stderr and exit code 2. Ctrl-C ends it with one line and exit code 130: at once
-while JAX compiles (XLA cannot be interrupted from Python, and unwinding through it crashed),
-and after writing what it has while a run simulates.
+with one line on stderr and exit code 2. Ctrl-C (or SIGTERM) ends it with one line and exit code
+130: at once while JAX compiles (XLA cannot be interrupted from Python, and unwinding through it
+crashed), and after writing what it has while a run simulates.
 """
 
 from __future__ import annotations
@@ -225,7 +225,7 @@ def exit_on_interrupt(message: str):
                 return
             if done.is_set() or not data:
                 return
-            if data[0] == signal.SIGINT:
+            if data[0] in (signal.SIGINT, signal.SIGTERM):
                 print(f"\ninterrupted {message}", file=sys.stderr, flush=True)
                 os._exit(EXIT_INTERRUPTED)
 
@@ -241,6 +241,9 @@ def exit_on_interrupt(message: str):
 
 
 def main(argv: list[str] | None = None) -> int:
+    if threading.current_thread() is threading.main_thread():
+        # A kill (SIGTERM) ends a run as Ctrl-C does: what was simulated is written.
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exit_:                    # argparse: --help, --version, usage errors
