@@ -101,6 +101,17 @@ def _parser() -> argparse.ArgumentParser:
                          help="K, parallel expansions of the vanilla case (e.g. 1 2 4 8)")
     planner.add_argument("--optimality", action="store_true",
                          help="also the exhaustive-search check for each K")
+    objective = which.add_parser("objective",
+                                 help="the plan against the best trot-like schedule, scored "
+                                      "exactly")
+    _device_argument(objective)
+    objective.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    objective.add_argument("--config", metavar="YAML",
+                           help="robot/mpc/solver config (default: built-in)")
+    objective.add_argument("--rollouts", type=_positive_int, nargs="+", default=[120, 5],
+                           help="M of the planners compared (default: 120 5)")
+    objective.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
+                           help="planner setting, e.g. planner.timing.max_swing_legs=2")
     every = which.add_parser("all", help="every benchmark in one process (for a GPU call)")
     _device_argument(every)
     every.add_argument("--out", default=os.path.join("out", "bench"),
@@ -295,6 +306,9 @@ def _dispatch(args) -> int:
             elif args.benchmark == "all":
                 from mcts_gait import bench_all
                 bench_all.main(args)
+            elif args.benchmark == "objective":
+                from mcts_gait import bench_objective
+                bench_objective.main(args)
             else:
                 from mcts_gait import bench_planner
                 bench_planner.main(args)

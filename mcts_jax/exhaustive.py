@@ -25,12 +25,15 @@ def feasible_sequences(timers: contact.ContactState, config: PlannerConfig) -> n
     sequences, filtered by replaying the rules along each."""
     candidates = np.stack(np.meshgrid(*[np.arange(contact.NUM_CONTACTS)] * config.depth,
                                       indexing="ij"), -1).reshape(-1, config.depth)
-    mask = _allowed(timers, jnp.asarray(candidates, jnp.int32), config)
+    mask = allowed(timers, jnp.asarray(candidates, jnp.int32), config)
     return candidates[np.asarray(mask)].astype(np.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _allowed(timers, sequences, config):
+def allowed(timers: contact.ContactState, sequences: jax.Array,
+            config: PlannerConfig) -> jax.Array:
+    """[S] bool: which sequences [S, H] of contact indices the timing rules allow from
+    ``timers`` (replayed step by step)."""
     def one(sequence):
         def step(carry, index):
             state, ok = carry

@@ -72,6 +72,13 @@ class PlannerConfig:
         all their rollouts one batched solve: K times fewer sequential steps for a GPU.
       virtual_loss: the cost of a virtual visit, relative to the node's mean, added along a
         selected path before the next of the K selections.
+      final_plan: 'greedy' (the paper's: the path of lowest mean cost, completed by the
+        cheapest rollout of its deepest node) or 'best_rollout' (the cheapest complete sequence
+        any rollout of the search scored).
+      rollout_statistic: how a node's M rollout costs become P̄_n: 'mean' (the paper's Eq. 3:
+        the expected cost under uniform random completion) or 'min' (the cheapest completion
+        found: an estimate of the best continuation's cost, free of the random tail's bias
+        towards short swings; see the README's planner-quality notes).
     """
 
     tree_dt: float = 0.08
@@ -88,6 +95,8 @@ class PlannerConfig:
     child_buckets: tuple[int, ...] = (4, 8, 16)
     parallel_expansions: int = 1
     virtual_loss: float = 1.0
+    final_plan: str = "greedy"
+    rollout_statistic: str = "mean"
 
     def __post_init__(self):
         if not self.tree_dt > 0:
@@ -114,6 +123,12 @@ class PlannerConfig:
         if self.capacity < 1 + self.parallel_expansions * contact.NUM_CONTACTS:
             raise ValueError(f"capacity must hold the root and 16 children per parallel "
                              f"expansion, got {self.capacity}")
+        if self.final_plan not in ("greedy", "best_rollout"):
+            raise ValueError(f"final_plan must be 'greedy' or 'best_rollout', got "
+                             f"{self.final_plan!r}")
+        if self.rollout_statistic not in ("mean", "min"):
+            raise ValueError(f"rollout_statistic must be 'mean' or 'min', got "
+                             f"{self.rollout_statistic!r}")
         if self.virtual_loss < 0:
             raise ValueError(f"virtual_loss must be non-negative, got {self.virtual_loss}")
 
@@ -244,9 +259,10 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
                         (feasible, kids.actions, kids.states, kids.sequences))
     per_child = lambda a: jnp.repeat(a, contact.NUM_CONTACTS, axis=0)  # noqa: E731
     rollout_mean = completions = None
+    completion_cost = jnp.full(flat[0].shape, jnp.inf, jnp.float32)
     qps = jnp.zeros((), jnp.int32)
     if config.rollouts > 0:
-        rollout_mean, completions, qps = _simulate_children(
+        rollout_mean, (completions, completion_cost), qps = _simulate_children(
             key, per_child(kids.path), per_child(kids.depth), *flat, root, config, setup)
     value_cost = None
     if value_fn is not None:
@@ -261,7 +277,8 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
     node_cost = jnp.where(jnp.isfinite(node_cost), node_cost, jnp.finfo(jnp.float32).max / 1e6)
     unflat = lambda a: None if a is None else a.reshape(  # noqa: E731
         (nodes.shape[0], contact.NUM_CONTACTS) + a.shape[1:])
-    costs = (unflat(node_cost), unflat(rollout_mean), unflat(value_cost), unflat(completions))
+    costs = (unflat(node_cost), unflat(rollout_mean), unflat(value_cost), unflat(completions),
+             unflat(completion_cost))
     for k in range(nodes.shape[0]):
         one = jax.tree.map(lambda a, k=k: a[k], (kids, costs))
         tree = jax.lax.cond(active[k], functools.partial(_add_children, node=nodes[k]),
@@ -271,7 +288,7 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
 
 def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
     """Writes the scored candidate children of ``node`` into the tree and backpropagates."""
-    kids, (node_cost, rollout_mean, value_cost, completions) = one
+    kids, (node_cost, rollout_mean, value_cost, completions, completion_cost) = one
     feasible, actions = kids.feasible, jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
     count = jnp.sum(feasible)
     slots = jnp.where(feasible, tree.node_count + jnp.cumsum(feasible) - 1, tree.capacity)
@@ -291,6 +308,7 @@ def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
         value_cost=update(tree.value_cost, nan if value_cost is None else value_cost, slots),
         node_cost=update(tree.node_cost, node_cost, slots),
         completion=update(tree.completion, completions, slots),
+        completion_cost=update(tree.completion_cost, completion_cost, slots),
         children=tree.children.at[node].set(jnp.where(feasible, slots, Tree.UNVISITED)),
         expanded=tree.expanded.at[node].set(True),
         dead_end=tree.dead_end.at[node].set(count == 0),
@@ -301,8 +319,8 @@ def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
 
 def _simulate_children(key, paths, depths, feasible, actions, states, sequences, root, config,
                        setup):
-    """(P̄ [C], cheapest completion [C, H], QPs solved) of the C candidate children (slots of
-    infeasible children: +inf and UNSET).
+    """(P̄ [C], (cheapest completion [C, H], its cost [C]), QPs solved) of the C candidate
+    children (slots of infeasible children: +inf and UNSET).
 
     Only the feasible children are simulated: they are packed first and the rollouts run in the
     smallest batch of ``config.child_buckets`` × M (times the expansions per step) that holds
@@ -329,17 +347,19 @@ def _simulate_children(key, paths, depths, feasible, actions, states, sequences,
             best = jnp.take_along_axis(full, jnp.argmin(totals, axis=1)[:, None, None],
                                        axis=1)[:, 0]
             slots = jnp.where(live, chosen, total)
-            mean = jnp.full(total, jnp.inf, jnp.float32)
+            inf = jnp.full(total, jnp.inf, jnp.float32)
             completion = jnp.full((total, config.depth), Tree.UNSET, jnp.int32)
-            return (mean.at[slots].set(jnp.mean(totals, axis=1), mode="drop"),
-                    completion.at[slots].set(best, mode="drop"))
+            statistic = jnp.min if config.rollout_statistic == "min" else jnp.mean
+            return (inf.at[slots].set(statistic(totals, axis=1), mode="drop"),
+                    completion.at[slots].set(best, mode="drop"),
+                    inf.at[slots].set(jnp.min(totals, axis=1), mode="drop"))
         return run
 
     per_step = total // contact.NUM_CONTACTS
     sizes = sorted({b * per_step for b in config.child_buckets} | {total})
     index = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), count), len(sizes) - 1)
-    mean, completion = jax.lax.switch(index, [bucket(s) for s in sizes])
-    return mean, completion, jnp.asarray(sizes)[index] * config.rollouts
+    mean, completion, best_cost = jax.lax.switch(index, [bucket(s) for s in sizes])
+    return mean, (completion, best_cost), jnp.asarray(sizes)[index] * config.rollouts
 
 
 def backpropagate(tree: Tree, node: jax.Array, visits: jax.Array, cost: jax.Array) -> Tree:
@@ -461,6 +481,11 @@ def _start(key: jax.Array, root: Root, config: PlannerConfig) -> _Search:
 def _result(search: _Search, config: PlannerConfig, setup: MPCSetup) -> PlanResult:
     tree = search.tree
     indices, node = best_sequence(tree)
+    if config.final_plan == "best_rollout":
+        cheapest = jnp.argmin(tree.completion_cost).astype(jnp.int32)
+        found = jnp.isfinite(tree.completion_cost[cheapest])
+        indices = jnp.where(found, tree.completion[cheapest], indices)
+        node = jnp.where(found, cheapest, node)
     # Before any expansion (or for a failed root) keep the current contact over the horizon.
     current = contact.contact_index(tree.state.contact[Tree.ROOT_INDEX])
     indices = jnp.where(indices >= 0, indices, current)

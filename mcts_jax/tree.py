@@ -33,6 +33,7 @@ class Tree:
       value_cost: [C] value-function estimate of the node (NaN: none).
       node_cost: [C] the node's own simulated cost P_n (mix of the two above).
       completion: [C, H] int32 the node's cheapest rollout: a complete sequence through it.
+      completion_cost: [C] that rollout's cost (QP + swing-time; inf: no rollout).
       children: [C, 16] int32 child index per next contact (UNVISITED if absent).
       expanded: [C] bool whether the node's children have been added.
       dead_end: [C] bool an expanded node without a feasible child.
@@ -50,6 +51,7 @@ class Tree:
     value_cost: jax.Array
     node_cost: jax.Array
     completion: jax.Array
+    completion_cost: jax.Array
     children: jax.Array
     expanded: jax.Array
     dead_end: jax.Array
@@ -95,6 +97,7 @@ def init_tree(root: ContactState, capacity: int, depth_limit: int) -> Tree:
         value_cost=full((capacity,), jnp.nan, f32),
         node_cost=full((capacity,), jnp.nan, f32),
         completion=full((capacity, depth_limit), Tree.UNSET, jnp.int32),
+        completion_cost=full((capacity,), jnp.inf, f32),
         children=full((capacity, NUM_CONTACTS), Tree.UNVISITED, jnp.int32),
         expanded=full((capacity,), False, bool),
         dead_end=full((capacity,), False, bool),
