@@ -29,7 +29,8 @@ class Tree:
       state: ContactState with fields [C, 4]: contact flags and timers after the node's step.
       visits: [C] int32 simulations in the node's subtree (its own included).
       cost_sum: [C] sum of the simulated node costs in the subtree.
-      rollout_cost: [C] P̄_n, mean QP + swing-time cost of the node's rollouts (NaN: none).
+      rollout_cost: [C] P̄_n, QP + swing-time cost of the node's rollouts: their mean, or their
+        minimum (``PlannerConfig.rollout_statistic``) (NaN: none).
       value_cost: [C] value-function estimate of the node (NaN: none).
       node_cost: [C] the node's own simulated cost P_n (mix of the two above).
       completion: [C, H] int32 the node's cheapest rollout: a complete sequence through it.
