@@ -13,8 +13,9 @@ timers); it can be ``jax.vmap``-ed over roots. The search repeats
 - backpropagation: add the children's costs and visits to every ancestor (visit-weighted means),
 
 and stops when selection reaches a terminal node (depth H: converged), or at the expansion cap or
-the tree's capacity (capped). The plan is the greedy path of lowest mean cost, completed to the
-horizon by the cheapest rollout of its last node.
+the tree's capacity (capped). The plan is the cheapest complete sequence any rollout scored
+(``final_plan: best_rollout``), or the greedy path of lowest mean cost completed to the horizon by
+the cheapest rollout of its last node (``greedy``).
 
 ``plan_with_budget`` runs the same search in jitted chunks from Python and stops at a wall-clock
 budget (the control loop's 80 ms), returning the best plan found so far; with a value function it
@@ -72,9 +73,12 @@ class PlannerConfig:
         all their rollouts one batched solve: K times fewer sequential steps for a GPU.
       virtual_loss: the cost of a virtual visit, relative to the node's mean, added along a
         selected path before the next of the K selections.
-      final_plan: 'greedy' (the paper's: the path of lowest mean cost, completed by the
-        cheapest rollout of its deepest node) or 'best_rollout' (the cheapest complete sequence
-        any rollout of the search scored).
+      final_plan: 'best_rollout' (the cheapest complete sequence any rollout of the search
+        scored; the default) or 'greedy' (the path of lowest mean cost, completed by the
+        cheapest rollout of its deepest node). The greedy path inherits the random-completion
+        bias of mean node costs and lost to a trot under the planner's own objective from every
+        measured root (README: planner quality); without rollouts (value function alone) the
+        plan is the greedy one.
       rollout_statistic: how a node's M rollout costs become P̄_n: 'mean' (the paper's Eq. 3:
         the expected cost under uniform random completion) or 'min' (the cheapest completion
         found: an estimate of the best continuation's cost, free of the random tail's bias
@@ -95,7 +99,7 @@ class PlannerConfig:
     child_buckets: tuple[int, ...] = (4, 8, 16)
     parallel_expansions: int = 1
     virtual_loss: float = 1.0
-    final_plan: str = "greedy"
+    final_plan: str = "best_rollout"
     rollout_statistic: str = "mean"
 
     def __post_init__(self):

@@ -238,3 +238,18 @@ def test_planner_is_near_optimal_against_exhaustive_search():
     the best 5 % of all feasible sequences on at least 18 of 20 random roots."""
     config = search.PlannerConfig(horizon=0.24, rollouts=120)
     assert optimality(roots(20, seed=0), config, SETUP)["good"] >= 18
+
+
+def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_objective():
+    """The root cause of the planner losing to a trot (README, planner quality): the greedy
+    mean-cost path pays for the random-completion bias; the cheapest scored sequence does not.
+    From two mid-trot roots (paper's tree, M = 5) the plan is within 2 % of the best trot-like
+    sequence under the exact objective."""
+    from mcts_gait import bench_objective
+    setup = MPCSetup()
+    config = search.PlannerConfig(rollouts=5, final_plan="best_rollout")
+    for seed, (name, root) in enumerate(bench_objective.roots(setup)[:3]):
+        if seed == 0:
+            continue                                                 # walking 0.12, 0.20
+        row = bench_objective.compare(root, config, setup, seed)
+        assert row["plan_over_best_trot"] <= 1.02, (name, row)
