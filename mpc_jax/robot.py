@@ -1,9 +1,9 @@
 """Robot parameters used by the MPC and the controller.
 
 The source of these numbers is replaceable: :class:`RobotParams` can be read from a YAML section
-(``mcts_gait/configs/*.yaml``, section ``robot``) or computed from a MuJoCo model (``sim.robot.srb_params``),
-which fills the same fields from the loaded MJCF. The defaults are those computed from the shipped
-Aliengo MJCF at its standing pose (a test keeps them in step).
+(``mcts_gait/configs/*.yaml``, section ``robot``) or computed from a MuJoCo model
+(``sim.robot.srb_params``), which fills the same fields from the loaded MJCF. The defaults are
+those computed from the shipped Aliengo MJCF at its standing pose (a test keeps them in step).
 """
 
 from __future__ import annotations

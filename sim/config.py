@@ -20,7 +20,6 @@ from sim.controller import ControllerConfig
 from sim.terrain import TerrainConfig
 
 
-
 @dataclasses.dataclass(frozen=True)
 class PushConfig:
     """Lateral pushes on the base (paper: 150 N for 100 ms every 3 s).

@@ -1,17 +1,19 @@
 """The closed loop in C MuJoCo at 1 kHz: measure, plan (12.5 Hz), MPC (250 Hz), leg control.
 
 ``Simulation(config).run(log_dir)`` streams the run's records to disk (``sim.log``) and returns a
-reader of them; ``sim.metrics`` turns the log into the figures of ``metrics.json``. Gait sources: a periodic trot, or the MCTS planner replanning
-from the executed contact state and timers. A plan that fails (status failed, or non-finite
-values) is replaced by the last valid plan, or a trot when there is none, and counted as a
-fallback; a plan slower than the budget is counted as a timeout (with ``sim.realtime`` the budget
-is enforced by ``plan_with_budget`` instead, at the price of reproducibility).
+reader of them; ``sim.metrics`` turns the log into the figures of ``metrics.json``. Gait sources:
+a periodic trot, or the MCTS planner replanning from the executed contact state and timers. A
+plan that fails (status failed, or non-finite values) is replaced by the last valid plan, or a
+trot when there is none, and counted as a fallback; a plan slower than the budget is counted
+(with ``sim.realtime`` the budget is enforced by ``plan_with_budget`` instead, at the price of
+reproducibility).
 """
 
 from __future__ import annotations
 
 import functools
 import time
+
 import jax
 import jax.numpy as jnp
 import mujoco

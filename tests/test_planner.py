@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from mcts_jax import contact, search
+from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 from mcts_jax.tree import Tree
 from mpc_jax.condensed import MPCConfig
 from mpc_jax.mpc import MPCSetup
-from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 
 SETUP = MPCSetup(mpc=MPCConfig(horizon=6))                  # 0.24 s: tree depth 3 at 0.08 s
 CONFIG = search.PlannerConfig(horizon=0.24, rollouts=8, capacity=40, max_expansions=100)
@@ -193,7 +193,8 @@ def test_root_of_the_wrong_shape_names_the_field():
                                          r"got \[3\]"):
         search.plan(jax.random.key(0), three_legs, config=CONFIG, setup=SETUP)
     short = root._replace(problem=root.problem._replace(reference=root.problem.reference[:3]))
-    with pytest.raises(ValueError, match=r"root.problem.reference must have shape \[\.\.\., 7, 12\]"):
+    with pytest.raises(ValueError,
+                       match=r"root.problem.reference must have shape \[\.\.\., 7, 12\]"):
         search.plan_with_budget(jax.random.key(0), short, config=CONFIG, setup=SETUP)
 
 

@@ -213,6 +213,27 @@ def test_log_reader_reads_windows_and_names_a_damaged_chunk(tmp_path):
         LogReader(str(tmp_path / "nowhere"))
 
 
+def test_figures_and_metrics_of_a_run(trot_run, tmp_path):
+    simulation, log = trot_run
+    written = figures.write_figures(log, str(tmp_path), simulation.config.sim.timestep)
+    assert [os.path.basename(p) for p in written] == ["gait.png", "velocity.png"]
+    assert all(os.path.getsize(p) > 10_000 for p in written)
+    result = metrics.metrics(log, simulation.config)
+    assert not result["fell"] and result["pushes"] == [] and not result["interrupted"]
+    assert result["mpc_solves"] == 750 and result["mean_tracking_cost"] > 0
+    assert result["duration"] == 3.0
+    assert result["nonfinite_states"] == result["nonfinite_forces"] == 0
+    # The streamed figures are those of the whole run held in memory.
+    whole, mpc = steps(log), log.read("mpc")
+    walking = whole.time >= 1.0
+    assert result["mean_forward_velocity"] == pytest.approx(
+        whole.velocity[walking, 0].astype(np.float64).mean(), rel=1e-9)
+    assert result["mean_tracking_cost"] == pytest.approx(
+        np.mean(mpc["cost"][mpc["time"] >= 1.0]), rel=1e-6)
+    assert result["distance"] == pytest.approx(whole.com[-1, 0] - whole.com[0, 0])
+    json.dumps(result)
+
+
 def test_srb_parameters_of_the_shipped_model_are_the_defaults():
     model = robot.load_spec().compile()
     computed, defaults = robot.srb_params(model), RobotParams()
