@@ -29,9 +29,10 @@ def _command(planner: str, duration: float, out: str, overrides: list[str]) -> l
 
 
 def _memory_at(health: dict, mark: float) -> float | None:
-    """Resident memory [MB] at the first record at or after ``mark`` simulated seconds."""
-    after = np.flatnonzero(health["time"] >= mark - 1e-6)
-    return float(health["rss_mb"][after[0]]) if after.size else None
+    """Resident memory [MB] at ``mark`` simulated seconds: the last record within the second
+    before it (records come once per simulated second; a 600 s run's last is at 599 s)."""
+    near = np.flatnonzero((health["time"] <= mark + 1e-6) & (health["time"] > mark - 1.0 - 1e-6))
+    return float(health["rss_mb"][near[-1]]) if near.size else None
 
 
 def summarise(folder: str) -> dict:

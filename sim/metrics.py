@@ -116,7 +116,7 @@ def metrics(log: LogReader, config: RunConfig) -> dict:
     health = log.read("health")
     return {
         "gait": summary.get("gait", cfg.gait),
-        "duration": round(float(ends[1]["time"]) + dt, 9) if ends else 0.0,
+        "duration": round(float(ends[1]["time"]) + dt, 6) if ends else 0.0,
         "interrupted": bool(summary.get("interrupted", not summary.get("complete", False))),
         "fell": bool(summary.get("fell", False)), "fall_time": summary.get("fall_time"),
         "distance": float(ends[1]["com"][0] - ends[0]["com"][0]) if ends else 0.0,
