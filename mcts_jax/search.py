@@ -267,7 +267,7 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
     qps = jnp.zeros((), jnp.int32)
     if config.rollouts > 0:
         rollout_mean, (completions, completion_cost), qps = _simulate_children(
-            key, per_child(kids.path), per_child(kids.depth), *flat, root, config, setup)
+            key, per_child(kids.path), per_child(kids.depth), *flat[:3], root, config, setup)
     value_cost = None
     if value_fn is not None:
         value_cost = value_fn(value_params, value.node_features(root_features, flat[3]))
@@ -321,8 +321,7 @@ def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
     return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, node_cost, 0.0)))
 
 
-def _simulate_children(key, paths, depths, feasible, actions, states, sequences, root, config,
-                       setup):
+def _simulate_children(key, paths, depths, feasible, actions, states, root, config, setup):
     """(P̄ [C], (cheapest completion [C, H], its cost [C]), QPs solved) of the C candidate
     children (slots of infeasible children: +inf and UNSET).
 
@@ -330,7 +329,6 @@ def _simulate_children(key, paths, depths, feasible, actions, states, sequences,
     smallest batch of ``config.child_buckets`` × M (times the expansions per step) that holds
     them (one compiled solve per bucket size, chosen with ``lax.switch``).
     """
-    del sequences
     total = feasible.shape[0]
     order = jnp.argsort(~feasible, stable=True)                 # the feasible children first
     count = jnp.sum(feasible)

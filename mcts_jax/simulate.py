@@ -86,8 +86,7 @@ def complete(key: jax.Array, paths: jax.Array, depths: jax.Array, actions: jax.A
         return jnp.where(steps < depth, path, jnp.where(steps == depth, action, shifted))
 
     keys = jax.random.split(key, (actions.shape[0], rollouts))
-    per_child = jax.vmap(lambda k, p, d, a, s: one(k, p, d, a, s), in_axes=(0, None, None, None,
-                                                                            None))
+    per_child = jax.vmap(one, in_axes=(0, None, None, None, None))       # over the M rollouts
     return jax.vmap(per_child)(keys, paths, depths, actions, states)
 
 
