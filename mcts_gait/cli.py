@@ -216,6 +216,17 @@ def _check_run_inputs(args) -> None:
     check_output_folder(args.out)
 
 
+_EXITING = threading.Lock()
+
+
+def _exit_interrupted(message: str) -> None:
+    """Prints "interrupted <message>" once and ends the process with 130 (no unwinding)."""
+    if _EXITING.acquire(blocking=False):
+        print(f"\ninterrupted {message}", file=sys.stderr, flush=True)
+        os._exit(EXIT_INTERRUPTED)
+    threading.Event().wait()           # the other thread is ending the process
+
+
 @contextmanager
 def exit_on_interrupt(message: str):
     """While active, Ctrl-C prints ``message`` and exits with 130 at once, even inside XLA.
@@ -240,13 +251,14 @@ def exit_on_interrupt(message: str):
             if done.is_set() or not data:
                 return
             if data[0] in (signal.SIGINT, signal.SIGTERM):
-                print(f"\ninterrupted {message}", file=sys.stderr, flush=True)
-                os._exit(EXIT_INTERRUPTED)
+                _exit_interrupted(message)
 
     thread = threading.Thread(target=watch, daemon=True)
     thread.start()
     try:
         yield
+    except KeyboardInterrupt:          # raised between two XLA calls: the same exit
+        _exit_interrupted(message)
     finally:
         done.set()
         signal.set_wakeup_fd(previous)
