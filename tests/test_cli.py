@@ -59,7 +59,7 @@ BAD_INPUTS = [
     (["run", "--out", "{file}"], "exists and is not a folder"),
     (["run", "--out", "{file}/below"], "cannot write there"),
     (["run", "--viewer"], "--viewer needs a display"),
-    (["run", "--seed", "-1"], "--seed: must be an integer ≥ 0"),
+    (["run", "--seed", "-1"], "--seed: must be at least 0, got -1"),
     (["run", "--set", "model=nowhere/robot.xml"], "robot model not found: {cwd}/nowhere/robot.xml"),
     (["bench", "qp", "--batch", "0"], "--batch: must be at least 1, got 0"),
     (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
