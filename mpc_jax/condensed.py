@@ -350,19 +350,27 @@ class Problem(NamedTuple):
       reference: [N + 1, 12] reference states.
       contact: [4] bool current contact state.
       feet: [4, 3] current foot positions (world).
+      body: the robot's mass properties when they differ from the static ``RobotParams`` of
+        the setup (a robot carrying a payload, randomised robots under ``vmap``); None: the
+        setup's.
     """
 
     state: jax.Array
     reference: jax.Array
     contact: jax.Array
     feet: jax.Array
+    body: srb.RigidBody | None = None
+
+    def rigid_body(self, robot: RobotParams) -> srb.RigidBody:
+        """The mass properties the QP uses: ``body``, or the setup's ``robot``."""
+        return srb.RigidBody.from_robot(robot) if self.body is None else self.body
 
 
 @full_precision
 def build_qp(problem: Problem, schedule: jax.Array, robot: RobotParams,
              config: MPCConfig, ground_height: jax.Array | float = 0.0) -> QP:
     """The exact condensed QP of one contact schedule [N, 4]."""
-    body = srb.RigidBody.from_robot(robot)
+    body = problem.rigid_body(robot)
     feet = foot_positions(schedule, problem.contact, problem.feet, problem.state,
                           problem.reference, robot, config.foothold, ground_height)
     forces = force_reference(schedule, body).astype(problem.state.dtype)
@@ -387,7 +395,7 @@ def build_shared_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
     Returns:
       A QP with P [n, n], A shared, q [B, n], l and u [B, m], constant [B], offset [B, n].
     """
-    body = srb.RigidBody.from_robot(robot)
+    body = problem.rigid_body(robot)
     dtype = problem.state.dtype
     feet = jax.vmap(lambda s: foot_positions(s, problem.contact, problem.feet, problem.state,
                                              problem.reference, robot, config.foothold,

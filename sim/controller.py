@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from mcts_jax.contact import ContactState
-from mpc_jax import admm, condensed, footholds, reference
+from mpc_jax import admm, condensed, footholds, reference, srb
 from mpc_jax.mpc import MPCSetup, solve_mpc
 
 
@@ -160,10 +160,11 @@ def mpc_schedule(gait: Gait, time: jax.Array, setup: MPCSetup) -> jax.Array:
 
 
 def mpc_problem(state: ControllerState, measurement: Measurement, command: reference.Command,
-                setup: MPCSetup) -> condensed.Problem:
-    """The MPC problem of now: reference from the command (height over the ground)."""
+                setup: MPCSetup, body: srb.RigidBody | None = None) -> condensed.Problem:
+    """The MPC problem of now: reference from the command (height over the ground); ``body``
+    overrides the setup's mass properties (see ``condensed.Problem``)."""
     ref = _reference(measurement, command, setup.mpc.horizon, setup.mpc.dt)
-    return condensed.Problem(measurement.state, ref, state.phase.contact, measurement.feet)
+    return condensed.Problem(measurement.state, ref, state.phase.contact, measurement.feet, body)
 
 
 def _reference(measurement: Measurement, command: reference.Command, horizon: int,
@@ -174,9 +175,10 @@ def _reference(measurement: Measurement, command: reference.Command, horizon: in
 
 
 def mpc_step(state: ControllerState, measurement: Measurement, gait: Gait,
-             command: reference.Command, setup: MPCSetup) -> ControllerState:
+             command: reference.Command, setup: MPCSetup,
+             body: srb.RigidBody | None = None) -> ControllerState:
     """Solves the MPC of the gait's schedule, warm-started; keeps the first forces."""
-    problem = mpc_problem(state, measurement, command, setup)
+    problem = mpc_problem(state, measurement, command, setup, body)
     schedule = mpc_schedule(gait, measurement.time, setup)
     warm = admm.Solution(state.warm_x, state.warm_y, None, None, None, None, None, None)
     result = solve_mpc(problem, schedule, setup, warm, measurement.ground)
@@ -204,6 +206,13 @@ def swing_progress(gait: Gait, time: jax.Array, state: ControllerState,
     landing = touchdown_time(gait, time, state, config)
     duration = jnp.maximum(landing - state.liftoff_time, gait.step)
     return (time - state.liftoff_time) / duration, duration, landing
+
+
+def swing_fraction(state: ControllerState, gait: Gait, time: jax.Array,
+                   config: ControllerConfig) -> jax.Array:
+    """[4] fraction of its swing each swing foot has covered at ``time``; −1 for stance feet."""
+    fraction = swing_progress(gait, time, state, config)[0]
+    return jnp.where(state.phase.contact, -1.0, fraction)
 
 
 def swing_trajectory(start: jax.Array, end: jax.Array, progress: jax.Array, duration: jax.Array,

@@ -22,18 +22,10 @@ import numpy as np
 from mcts_jax import search
 from mpc_jax.mpc import MPCSetup
 from mpc_jax.reference import Command
-from sim import controller, robot
+from sim import controller, robot, schedule
 from sim.config import RunConfig
 from sim.log import LogReader, LogWriter
 from sim.terrain import Terrain
-
-
-def _euler(quat: np.ndarray) -> np.ndarray:
-    w, x, y, z = quat
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
 
 
 class Simulation:
@@ -56,23 +48,29 @@ class Simulation:
         self._build_functions()
 
     def _build_functions(self):
-        setup, cfg = self.setup, self.config.controller
-        dt = self.config.sim.timestep
+        setup, cfg, sim = self.setup, self.config.controller, self.config.sim
+        dt = sim.timestep
+        settle = schedule.steps(sim.settle_time, dt)
+        push = schedule.Push.create(sim.push.force, sim.push.duration, sim.push.interval,
+                                    sim.push.swing_phase, dt)
 
         @functools.partial(jax.jit, static_argnames="with_mpc")
-        def control(state, measurement, gait, command, with_mpc):
+        def control(state, timing, step, measurement, gait, command, with_mpc):
+            """One controller step: (state, torques [4, 3], push schedule, push started,
+            pushing, fallen)."""
             state = controller.update_phase(state, gait, measurement, dt)
             if with_mpc:
                 state = controller.mpc_step(state, measurement, gait, command, setup)
-            return state, controller.leg_torques(state, measurement, gait, command, setup, cfg,
-                                                 self._limits)
+            torques = controller.leg_torques(state, measurement, gait, command, setup, cfg,
+                                             self._limits)
+            fraction = controller.swing_fraction(state, gait, measurement.time, cfg)
+            timing, started, pushing = schedule.push_update(
+                timing, step, schedule.walking(step, settle), fraction, push)
+            return (state, torques, timing, started, pushing,
+                    schedule.fallen(measurement, sim.fall_height))
 
-        @jax.jit
-        def progress(state, gait, now):
-            fraction = controller.swing_progress(gait, now, state, cfg)[0]
-            return jnp.where(state.phase.contact, -1.0, fraction)
-
-        self._control, self._progress = control, progress
+        self._control = control
+        self._settle, self._push = settle, push
         self._problem = jax.jit(functools.partial(controller.mpc_problem, setup=setup))
 
     # -- the physics side -------------------------------------------------------------------
@@ -88,7 +86,7 @@ class Simulation:
         m, d, idx = self.model, self.data, self.index
         mujoco.mj_subtreeVel(m, d)
         base = idx.base_body
-        euler = _euler(d.xquat[base])
+        euler = robot.euler_angles(d.xquat[base])
         omega = d.qvel[m.jnt_dofadr[m.body_jntadr[base]] + 3:][:3]
         com = d.subtree_com[base]
         state = np.concatenate([com, d.subtree_linvel[base], euler, omega])
@@ -123,9 +121,9 @@ class Simulation:
         stand = controller.make_gait(0.0, self.setup.mpc.dt, jnp.ones((1, 4), bool))
         gait, plan_gait = stand, None
         steps = int(round(cfg.duration / cfg.timestep))
+        settle = int(self._settle)
+        timing = schedule.init_schedule(settle, self._push)
         fell, fall_time, interrupted = False, None, False
-        push_end = -1.0
-        next_push = cfg.settle_time + cfg.push.interval
         key = jax.random.key(self.seed)
         bar = None
         if progress_bar:
@@ -136,28 +134,30 @@ class Simulation:
         commands = {False: ((0.0, 0.0, 0.0), Command.create(height=height)),
                     True: ((cfg.forward, cfg.lateral, cfg.yaw_rate),
                            Command.create(cfg.forward, cfg.lateral, cfg.yaw_rate, height))}
+        push_force = np.asarray(self._push.force)
         writer = LogWriter(log_dir, cfg.timestep)
         start_wall = time.perf_counter()
         try:
             for step in range(steps):
                 mujoco.mj_step1(self.model, self.data)
                 now = float(self.data.time)
-                walking = now >= cfg.settle_time
+                walking = schedule.walking(step, settle)
                 command_values, command = commands[walking]
                 measurement = self.measure()
-                if walking and cfg.gait == "trot" and step % cfg.mpc_every == 0:
+                if walking and cfg.gait == "trot" and schedule.due(step, cfg.mpc_every):
                     gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty,
                                            self.setup.mpc.dt)
-                if walking and cfg.gait == "mcts" and step % cfg.plan_every == 0:
+                if walking and cfg.gait == "mcts" and schedule.due(step, cfg.plan_every):
                     key, sub = jax.random.split(key)
                     gait, plan_gait, failed, seconds, result = self._replan(
                         sub, state, measurement, command, plan_gait, now)
                     writer.event("plans", time=now, seconds=seconds,
                                  expansions=int(result.expansions), status=int(result.status),
                                  fallback=failed, finite=bool(np.isfinite(result.cost)))
-                with_mpc = step % cfg.mpc_every == 0
-                state, torques = self._control(state, measurement, gait, command,
-                                               with_mpc=with_mpc)
+                with_mpc = schedule.due(step, cfg.mpc_every)
+                state, torques, timing, started, pushing, fallen = self._control(
+                    state, timing, jnp.asarray(step, jnp.int32), measurement, gait, command,
+                    with_mpc=with_mpc)
                 torques = np.asarray(torques)
                 if with_mpc:
                     writer.event("mpc", time=now, cost=float(state.mpc_cost),
@@ -165,18 +165,12 @@ class Simulation:
                                  finite=bool(np.all(np.isfinite(torques))
                                              and np.all(np.isfinite(state.forces))))
                 self.data.ctrl[self.index.actuators.reshape(-1)] = torques.reshape(-1)
-                # Pushes: after each interval, once the first swinging foot reaches the phase.
+                if started:
+                    writer.event("pushes", time=now)
+                pushing = bool(pushing)
                 self.data.xfrc_applied[base] = 0.0
-                if cfg.push.force and walking and now >= next_push and push_end < now:
-                    swing = np.asarray(self._progress(state, gait,
-                                                      jnp.asarray(now, jnp.float32)))
-                    if np.any(swing >= cfg.push.swing_phase):
-                        writer.event("pushes", time=now)
-                        push_end = now + cfg.push.duration
-                        next_push = now + cfg.push.interval
-                pushing = now < push_end
                 if pushing:
-                    self.data.xfrc_applied[base, 1] = cfg.push.force
+                    self.data.xfrc_applied[base, 0:3] = push_force
                 mujoco.mj_step2(self.model, self.data)
                 writer.step(time=now, com=measurement.state[0:3],
                             velocity=measurement.state[3:6], euler=measurement.state[6:9],
@@ -186,9 +180,7 @@ class Simulation:
                     bar.update(50)
                 if on_step is not None:
                     on_step(self)
-                clearance = measurement.state[2] - measurement.ground
-                if not (clearance >= cfg.fall_height) or not np.all(
-                        np.abs(measurement.state[6:8]) <= 1.0):     # NaN counts as a fall
+                if fallen:
                     fell, fall_time = True, now
                     break
         except KeyboardInterrupt:
@@ -233,10 +225,10 @@ class Simulation:
         measurement = self.measure()
         command = Command.create(0.3, height=self.setup.robot.standing_height)
         gait = controller.trot(0.0, 1.4, 0.6, self.setup.mpc.dt)
+        timing = schedule.init_schedule(self._settle, self._push)
         for with_mpc in (True, False):
-            jax.block_until_ready(self._control(state, measurement, gait, command,
-                                                with_mpc=with_mpc))
-        jax.block_until_ready(self._progress(state, gait, jnp.asarray(0.0, jnp.float32)))
+            jax.block_until_ready(self._control(state, timing, jnp.asarray(0, jnp.int32),
+                                                measurement, gait, command, with_mpc=with_mpc))
         if self.config.sim.gait == "mcts":
             self._replan(jax.random.key(0), state, measurement, command, None, 0.0)
             if self.config.sim.realtime:

@@ -115,6 +115,16 @@ def standing_qpos(model: mujoco.MjModel, robot: RobotIndex,
     return qpos
 
 
+def euler_angles(quat, xp=np):
+    """ZYX Euler angles (roll, pitch, yaw) [3] of a unit quaternion (w, x, y, z) [4]; ``xp`` is
+    ``numpy`` (the C loop) or ``jax.numpy`` (the MJX loop)."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    roll = xp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = xp.arcsin(xp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return xp.stack([roll, pitch, yaw])
+
+
 def srb_params(model: mujoco.MjModel, robot: RobotIndex | None = None) -> RobotParams:
     """RobotParams from the model: total mass, composite inertia about the CoM (base frame) and
     hip positions relative to the CoM, at the standing pose."""

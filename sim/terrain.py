@@ -90,20 +90,22 @@ class Terrain:
                 half = -0.5 * c.slope                     # uphill along +x
                 geom.quat = [np.cos(half), 0.0, np.sin(half), 0.0]
 
-    def height(self, x: float, y: float) -> float:
-        """Ground height [m] at (x, y)."""
+    def height(self, x, y, xp=np):
+        """Ground height [m] at (x, y); ``xp`` is ``numpy`` (floats in, a float out) or
+        ``jax.numpy`` (traced arrays, for the MJX loop)."""
         c = self.config
         if c.kind == "slope":
-            return float(np.tan(c.slope) * x)
-        if c.kind == "rough":
-            rows, cols = self._heights.shape
+            value = np.tan(c.slope) * x
+        elif c.kind == "rough":
+            h = self._heights if xp is np else xp.asarray(self._heights, xp.float32)
+            rows, cols = h.shape
             u = (x + self.HALF_SIZE) / (2 * self.HALF_SIZE) * (cols - 1)
             v = (y + self.HALF_SIZE) / (2 * self.HALF_SIZE) * (rows - 1)
-            u, v = np.clip(u, 0, cols - 1.001), np.clip(v, 0, rows - 1.001)
-            i, j = int(v), int(u)
+            u, v = xp.clip(u, 0, cols - 1.001), xp.clip(v, 0, rows - 1.001)
+            i, j = xp.floor(v).astype(np.int32), xp.floor(u).astype(np.int32)
             a, b = v - i, u - j
-            h = self._heights
             value = ((1 - a) * (1 - b) * h[i, j] + (1 - a) * b * h[i, j + 1]
-                     + a * (1 - b) * h[i + 1, j] + a * b * h[i + 1, j + 1])
-            return float(value * c.roughness)
-        return 0.0
+                     + a * (1 - b) * h[i + 1, j] + a * b * h[i + 1, j + 1]) * c.roughness
+        else:
+            value = 0.0 * x
+        return float(value) if xp is np else xp.asarray(value, xp.float32)

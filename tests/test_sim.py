@@ -280,7 +280,7 @@ def test_run_memory_does_not_grow_with_its_length_and_the_log_does_on_disk(trot_
         config = dataclasses.replace(simulation.config, sim=dataclasses.replace(
             simulation.config.sim, duration=duration))
         short = loop.Simulation(config)
-        short._control, short._progress = simulation._control, simulation._progress  # compiled
+        short._control = simulation._control                       # compiled
         folder = tmp_path / f"log{duration:g}"
         tracemalloc.start()
         log = short.run(str(folder))
