@@ -1,5 +1,6 @@
-"""The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``bench qp``, ``bench planner``,
-``bench all`` (every GPU figure in one process), ``bench soak`` (long runs).
+"""The ``mcts-gait`` command line: ``run`` (closed-loop walking), ``generate`` (a tree dataset on
+MJX), ``dataset`` (inspect one), ``bench qp``, ``bench planner``, ``bench generate``, ``bench all``
+(every GPU figure in one process), ``bench soak`` (long runs).
 
 Everything a user passes is checked before JAX compiles anything: a bad value ends the command
 with one line on stderr and exit code 2. Ctrl-C (or SIGTERM) ends it with one line and exit code
@@ -140,6 +141,24 @@ def _parser() -> argparse.ArgumentParser:
                       help="folder of the runs and soak.json (default: runs/soak)")
     soak.add_argument("--set", action="append", metavar="KEY=VALUE",
                       help="config override passed to every run")
+    gen_bench = which.add_parser("generate", help="MJX dataset generation: trees/min, split")
+    _generate_arguments(gen_bench, bench=True)
+    gen_bench.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    gen_bench.add_argument("--batch", type=_positive_int, nargs="+", default=[2, 8, 32],
+                           help="robot counts (default: 2 8 32)")
+    gen_bench.add_argument("--rounds", type=_positive_int, default=3,
+                           help="timed planning rounds per robot count (default: 3)")
+    gen = commands.add_parser("generate", help="write a dataset of MCTS trees on MJX")
+    _generate_arguments(gen, bench=False)
+    gen.add_argument("--robots", type=_positive_int, default=8,
+                     help="robots simulated in parallel (a multiple of the device count)")
+    gen.add_argument("--trees", type=_positive_int, required=True,
+                     help="stop once the dataset holds at least this many trees")
+    gen.add_argument("--out", required=True, help="dataset folder (the same command continues it)")
+    gen.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    show = commands.add_parser("dataset", help="print a tree dataset's summary as JSON")
+    show.add_argument("folder", help="dataset folder")
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
@@ -157,6 +176,15 @@ def _parser() -> argparse.ArgumentParser:
     _device_argument(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
+
+
+def _generate_arguments(parser: argparse.ArgumentParser, bench: bool) -> None:
+    parser.add_argument("--config", metavar="YAML",
+                        help="generate config: a path or a shipped config's name "
+                             "(default: generate)")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set planner.rollouts=30")
+    _device_argument(parser)
 
 
 # XLA's CPU backend hands reductions and element-wise work to YNNPACK by default, whose fixed
@@ -262,6 +290,35 @@ def exit_on_interrupt(message: str):
         reader.close()
 
 
+def _generate(args) -> int:
+    from mcts_gait import bench_generate, generate
+    from sim.robot import ModelError
+    from train.dataset import DatasetError
+    from train.generate import load_generate_config
+    try:
+        config = load_generate_config(config_path(args.config, default="generate"),
+                                      args.set or [])
+    except (ValueError, ModelError) as err:
+        raise UsageError(str(err)) from None
+    if args.command == "generate":
+        check_output_folder(args.out)
+        import jax
+        if args.robots % len(jax.devices()):
+            raise UsageError(f"--robots {args.robots} does not split over the "
+                             f"{len(jax.devices())} devices: use a multiple of "
+                             f"{len(jax.devices())}")
+        with exit_on_interrupt("during generate: the dataset keeps the shards written; the "
+                               "same command continues it"):
+            try:
+                return generate.main(args, config)
+            except DatasetError as err:
+                raise UsageError(str(err)) from None
+    if getattr(args, "json", None):
+        check_output_folder(os.path.dirname(os.path.abspath(args.json)), "--json")
+    with exit_on_interrupt("during bench generate"):
+        return bench_generate.main(args, config)
+
+
 def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         # A kill (SIGTERM) ends a run as Ctrl-C does: what was simulated is written.
@@ -285,6 +342,15 @@ def _dispatch(args) -> int:
     _select_device(getattr(args, "device", None))
     from mpc_jax.config import ConfigError
     try:
+        if args.command == "dataset":
+            from mcts_gait import generate
+            from train.dataset import DatasetError
+            try:
+                return generate.show(args.folder)
+            except DatasetError as err:
+                raise UsageError(str(err)) from None
+        if args.command == "generate" or getattr(args, "benchmark", None) == "generate":
+            return _generate(args)
         if args.command == "run":
             from mcts_gait import run
             from sim.config import load_run_config

@@ -17,18 +17,23 @@ payload (in its MJX body mass and inertia, and in its MPC's and planner's rigid 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):    # mjx prints that the optional warp is absent
+    from mujoco import mjx
 
 from mcts_jax import contact, search, value
-from mpc_jax.mpc import MPCSetup
+from mpc_jax import admm, condensed
+from mpc_jax.mpc import MPC_SOLVER, MPCSetup
 from mpc_jax.reference import Command
 from sim import controller, randomize, robot, schedule
 from sim.controller import ControllerConfig
@@ -73,6 +78,30 @@ class EpisodeConfig:
     def rounds(self) -> int:
         """Planning rounds per episode."""
         return int(np.ceil(self.duration / (self.plan_every * self.timestep)))
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchConfig:
+    """The MJX loop's settings (the sections of ``mcts-gait generate``'s config): as a run's
+    (``sim.config.RunConfig``), with ``episode`` for ``sim`` and the ``randomize`` ranges for the
+    fixed command and pushes. Defaults: the paper's planner (dt 0.08 s, M = 120, horizon 0.64 s;
+    one rollout bucket of 16 children, as batched planners should) and the control loop's MPC."""
+
+    model: str = ""
+    mpc: condensed.MPCConfig = condensed.MPCConfig()
+    solver: admm.Settings = dataclasses.replace(MPC_SOLVER, max_iter=200)
+    planner: search.PlannerConfig = search.PlannerConfig(child_buckets=(16,))
+    controller: ControllerConfig = ControllerConfig()
+    episode: EpisodeConfig = EpisodeConfig()
+    randomize: randomize.RandomizeConfig = randomize.RandomizeConfig()
+    terrain: TerrainConfig = TerrainConfig()
+
+    def __post_init__(self):
+        if self.episode.gait == "mcts":
+            self.planner.check_mpc(self.mpc)
+            if self.planner.rollouts == 0:
+                raise ValueError("planner.rollouts = 0 means a value function alone: the "
+                                 "dataset's targets need rollouts (planner.rollouts ≥ 1)")
 
 
 class RobotState(NamedTuple):
@@ -163,7 +192,9 @@ def measure(model: mjx.Model, data: mjx.Data, index: robot.RobotIndex,
     base = index.base_body
     dof = int(model.jnt_dofadr[model.body_jntadr[base]])
     com = data.subtree_com[base]
-    state = jnp.concatenate([com, data.subtree_linvel[base],
+    # MJX ≥ 3.3 keeps the JAX-backend-only fields in data._impl (direct access is deprecated).
+    linear = getattr(data, "_impl", data).subtree_linvel[base]
+    state = jnp.concatenate([com, linear,
                              robot.euler_angles(data.xquat[base], jnp),
                              data.qvel[dof + 3:dof + 6]])
 
@@ -182,40 +213,23 @@ def measure(model: mjx.Model, data: mjx.Data, index: robot.RobotIndex,
 
 
 class BatchSimulation:
-    """B robots in MJX (see the module doc).
+    """B robots in MJX (see the module doc) under ``config``; the MPC's nominal rigid body is
+    computed from the model (``sim.robot.srb_params``), each robot's adds its payload."""
 
-    Args:
-      robots: B.
-      setup: the MPC setup of the nominal robot (its SRB parameters are the model's).
-      planner: the planner's settings (M = 120, dt 0.08 s in the paper's dataset).
-      controller_config: the leg controller (gains and step height are per robot).
-      episode: episode settings.
-      randomization: the ranges robots are drawn from.
-      terrain: the terrain all robots walk on.
-      model_path: MJCF (None: the shipped Aliengo).
-    """
-
-    def __init__(self, robots: int, *, planner: search.PlannerConfig,
-                 controller_config: ControllerConfig = ControllerConfig(),
-                 episode: EpisodeConfig = EpisodeConfig(),
-                 randomization: randomize.RandomizeConfig = randomize.RandomizeConfig(),
-                 terrain: TerrainConfig = TerrainConfig(), model_path: str | None = None,
-                 mpc=None, solver=None):
+    def __init__(self, robots: int, config: BatchConfig):
         if robots < 1:
             raise ValueError(f"robots must be at least 1, got {robots}")
-        self.robots, self.planner, self.episode = robots, planner, episode
-        self.controller_config, self.randomization = controller_config, randomization
-        spec = robot.load_spec(model_path)
-        self.terrain = Terrain(terrain)
+        self.robots, self.config = robots, config
+        self.planner, self.episode = config.planner, config.episode
+        self.controller_config, self.randomization = config.controller, config.randomize
+        spec = robot.load_spec(config.model or None)
+        self.terrain = Terrain(config.terrain)
         self.terrain.add_to(spec)
-        spec.option.timestep = episode.timestep
+        spec.option.timestep = config.episode.timestep
         self.model = spec.compile()
         self.index = robot.index(self.model)
-        params = robot.srb_params(self.model, self.index)
-        kwargs = {k: v for k, v in (("mpc", mpc), ("solver", solver)) if v is not None}
-        self.setup = MPCSetup(robot=params, **kwargs)
-        if episode.gait == "mcts":
-            planner.check_mpc(self.setup.mpc)
+        self.setup = MPCSetup(robot=robot.srb_params(self.model, self.index), mpc=config.mpc,
+                              solver=config.solver)
         self.mjx_model = mjx.put_model(self.model)
         data = mujoco.MjData(self.model)
         data.qpos[:] = robot.standing_qpos(self.model, self.index,
