@@ -157,13 +157,27 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="dataset folder (the same command continues it)")
     gen.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train = commands.add_parser("train", help="train the value function on tree datasets")
+    train.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
+    train.add_argument("--out", required=True,
+                       help="folder of the checkpoints (latest/, best/), metrics.csv, loss.png")
+    train.add_argument("--epochs", type=_positive_int, help="epochs (train.epochs)")
+    train.add_argument("--resume", action="store_true", help="continue from OUT/latest")
+    train.add_argument("--set", action="append", metavar="KEY=VALUE",
+                       help="override a training setting, e.g. --set batch_size=1024")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _device_argument(train)
     show = commands.add_parser("dataset", help="print a tree dataset's summary as JSON")
     show.add_argument("folder", help="dataset folder")
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
                           f"({', '.join(shipped_configs())}; default: demo)")
-    run.add_argument("--planner", choices=("mcts", "trot"), help="gait source (sim.gait)")
+    run.add_argument("--planner", choices=("mcts", "hybrid", "vf", "trot"),
+                     help="gait source: vanilla MCTS, hybrid (rollouts + value function) or "
+                          "value function alone (both under the 80 ms budget), or a trot")
+    run.add_argument("--checkpoint", metavar="DIR",
+                     help="value-function checkpoint for --planner hybrid|vf (sim.value_function)")
     run.add_argument("--duration", type=float, help="simulated seconds (sim.duration)")
     run.add_argument("--out", default=os.path.join("runs", "latest"),
                      help="folder for metrics.json, figures, the log and the video "
@@ -290,6 +304,27 @@ def exit_on_interrupt(message: str):
         reader.close()
 
 
+def _train(args) -> int:
+    from mcts_gait import train_command
+    from mpc_jax.config import from_dict, parse_overrides
+    from train.dataset import DatasetError
+    from train.train import CheckpointError, TrainConfig
+    overrides = parse_overrides(args.set or [])
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    try:
+        config = from_dict(TrainConfig, overrides, source="--set")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    check_output_folder(args.out)
+    with exit_on_interrupt("during train: OUT/latest holds the last finished epoch; "
+                           "--resume continues"):
+        try:
+            return train_command.main(args, config)
+        except (DatasetError, CheckpointError) as err:
+            raise UsageError(str(err)) from None
+
+
 def _generate(args) -> int:
     from mcts_gait import bench_generate, generate
     from sim.robot import ModelError
@@ -349,19 +384,26 @@ def _dispatch(args) -> int:
                 return generate.show(args.folder)
             except DatasetError as err:
                 raise UsageError(str(err)) from None
+        if args.command == "train":
+            return _train(args)
         if args.command == "generate" or getattr(args, "benchmark", None) == "generate":
             return _generate(args)
         if args.command == "run":
             from mcts_gait import run
             from sim.config import load_run_config
             from sim.robot import ModelError
+            from train.train import CheckpointError
             try:
-                config = load_run_config(config_path(args.config), run.overrides(args))
+                try:
+                    items = run.overrides(args)
+                except ValueError as err:
+                    raise UsageError(str(err)) from None
+                config = load_run_config(config_path(args.config), items)
                 _check_run_inputs(args)
                 if args.video and not os.environ.get("DISPLAY"):
                     os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo renders
                 return run.main(args, config)
-            except (ConfigError, ModelError) as err:
+            except (ConfigError, ModelError, CheckpointError) as err:
                 raise UsageError(str(err)) from None
         if args.benchmark == "soak":
             from mcts_gait import bench_soak

@@ -20,8 +20,18 @@ LOG_FOLDER = "log"
 def overrides(args) -> list[str]:
     """The config overrides of the command line (``--set``, ``--planner``, ``--duration``)."""
     items = list(args.set or [])
-    if args.planner:
+    if args.planner in ("mcts", "trot"):
         items.append(f"sim.gait={args.planner}")
+    elif args.planner in ("hybrid", "vf"):
+        # The learned planners run under the budget, as in the paper (12.5 Hz).
+        items += ["sim.gait=mcts", "sim.realtime=true"]
+        if args.planner == "vf":
+            items.append("planner.rollouts=0")
+        if not args.checkpoint:
+            raise ValueError(f"--planner {args.planner} needs --checkpoint (a value-function "
+                             "checkpoint: mcts-gait train's OUT/best)")
+    if getattr(args, "checkpoint", None):
+        items.append(f"sim.value_function={os.path.abspath(args.checkpoint)}")
     if args.duration is not None:
         items.append(f"sim.duration={args.duration}")
     return items

@@ -60,6 +60,9 @@ class SimConfig:
       plan_budget: the planner's wall-clock budget [s]; a longer plan counts as a timeout.
       realtime: enforce the budget (plan_with_budget; not reproducible) instead of running the
         capped search and counting timeouts.
+      value_function: a value-function checkpoint (``mcts-gait train``'s ``OUT/best``) the
+        planner mixes into its node costs (hybrid; with ``planner.rollouts: 0`` the VF alone);
+        empty: the vanilla planner.
       push: lateral pushes.
     """
 
@@ -77,6 +80,7 @@ class SimConfig:
     fall_height: float = 0.15
     plan_budget: float = 0.08
     realtime: bool = False
+    value_function: str = ""
     push: PushConfig = PushConfig()
 
     def __post_init__(self):
@@ -114,9 +118,10 @@ class RunConfig:
         if self.sim.gait != "mcts":
             return
         self.planner.check_mpc(self.mpc)
-        if self.planner.rollouts == 0:
+        if self.planner.rollouts == 0 and not self.sim.value_function:
             raise ValueError("planner.rollouts = 0 means scoring nodes by a value function "
-                             "alone, and the run has none: use planner.rollouts ≥ 1")
+                             "alone, and the run has none: use planner.rollouts ≥ 1 or set "
+                             "sim.value_function (--checkpoint)")
         if (self.sim.plan_every * self.sim.timestep) > self.planner.horizon + 1e-9:
             raise ValueError(f"plans every {self.sim.plan_every * self.sim.timestep:g} s "
                              f"outlast the planner's horizon ({self.planner.horizon:g} s)")

@@ -43,6 +43,16 @@ class Simulation:
         params = robot.srb_params(self.model, self.index)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.data = mujoco.MjData(self.model)
+        self.value_fn, self.value_params = None, None
+        if config.sim.value_function:
+            from train.model import value_function
+            from train.train import CheckpointError, load
+            network, meta = load(config.sim.value_function)
+            if meta["depth_limit"] != config.planner.depth:
+                raise CheckpointError(
+                    f"{config.sim.value_function} was trained on trees of depth "
+                    f"{meta['depth_limit']}, the planner's depth is {config.planner.depth}")
+            self.value_fn, self.value_params = value_function(network)
         self._jacobian = np.zeros((3, self.model.nv))
         self._limits = jnp.asarray(self.index.torque_limits)
         self._build_functions()
@@ -199,11 +209,12 @@ class Simulation:
         cfg, planner = self.config.sim, self.config.planner
         root = search.Root(self._problem(state, measurement, command), state.phase)
         start = time.perf_counter()
+        value = dict(value_params=self.value_params, value_fn=self.value_fn)
         if cfg.realtime:
             result = search.plan_with_budget(key, root, config=planner, setup=self.setup,
-                                             budget=cfg.plan_budget)
+                                             budget=cfg.plan_budget, **value)
         else:
-            result = search.plan(key, root, config=planner, setup=self.setup)
+            result = search.plan(key, root, config=planner, setup=self.setup, **value)
         result = jax.block_until_ready(result)
         seconds = time.perf_counter() - start
         failed = int(result.status) == search.Status.FAILED or not bool(
@@ -233,8 +244,11 @@ class Simulation:
             self._replan(jax.random.key(0), state, measurement, command, None, 0.0)
             if self.config.sim.realtime:
                 root = search.Root(self._problem(state, measurement, command), state.phase)
-                search.plan_with_budget(jax.random.key(0), root, config=self.config.planner,
-                                        setup=self.setup, budget=1e3)
+                for share in (0.0, 1.0):         # both phases of a hybrid search compile
+                    search.plan_with_budget(jax.random.key(0), root, config=self.config.planner,
+                                            setup=self.setup, budget=1e3, value_only_after=share,
+                                            value_params=self.value_params,
+                                            value_fn=self.value_fn)
         return time.perf_counter() - start
 
 

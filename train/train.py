@@ -1,0 +1,319 @@
+"""Training the value function on a tree dataset (Flax NNX + Optax, checkpoints with Orbax).
+
+``fit(config, data, out)`` trains :class:`train.model.ValueNetwork` to predict P̄_n from a node's
+features (30 + 4H values, ``value.node_features``) with a weighted mean-squared error on
+standardised targets; inputs and targets are standardised with statistics of the training split,
+stored in the network (``input_mean`` …) and so in every checkpoint. Optax: gradient clipping,
+AdamW, linear warm-up then cosine decay. After every epoch: validation on held-out *episodes*
+(MSE, R², RMSE per depth), a row of ``metrics.csv``, the loss-curve PNG, and Orbax checkpoints in
+``out/latest`` (to resume) and ``out/best`` (lowest validation MSE). The data order and dropout
+of epoch e are seeded by (seed, e), so a run resumed from ``latest`` ends with the same weights as
+an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from train.dataset import NodeFilter, TreeDataset
+from train.model import ValueNetwork
+
+CHECKPOINT_FORMAT = "mcts-gait value function"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, damaged, or of another architecture."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Attributes:
+      hidden, layers, dropout: the MLP (paper: 3 × 512, batch norm, dropout, ReLU).
+      batch_size: nodes per step.
+      epochs: passes over the training split.
+      learning_rate: peak learning rate (after warm-up); cosine decay to 1 % by the end.
+      warmup_steps: linear warm-up steps.
+      weight_decay: AdamW's decoupled weight decay.
+      clip_norm: global gradient-norm clip.
+      validation_fraction: share of the episodes held out.
+      min_visits: nodes with fewer visits are not used.
+      seed: data order, dropout and initialisation.
+    """
+
+    hidden: int = 512
+    layers: int = 3
+    dropout: float = 0.1
+    batch_size: int = 512
+    epochs: int = 30
+    learning_rate: float = 1e-3
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    clip_norm: float = 1.0
+    validation_fraction: float = 0.1
+    min_visits: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("hidden", "layers", "batch_size", "epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be at least 1")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError("train.dropout must lie in [0, 1)")
+
+    def architecture(self, features: int) -> dict:
+        return {"features": features, "hidden": self.hidden, "layers": self.layers,
+                "dropout": self.dropout}
+
+
+def _filters(config: TrainConfig) -> tuple[NodeFilter, NodeFilter]:
+    common = dict(validation_fraction=config.validation_fraction, min_visits=config.min_visits)
+    return NodeFilter(split="train", **common), NodeFilter(split="val", **common)
+
+
+def statistics(data: TreeDataset, select: NodeFilter) -> dict[str, np.ndarray]:
+    """Mean and standard deviation of the features and the target over the selected nodes (one
+    streaming pass); a constant feature gets scale 1."""
+    count, total, squares, t_sum, t_squares = 0, 0.0, 0.0, 0.0, 0.0
+    for batch in data.batches(4096, select, shuffle=False):
+        w = batch["weight"][:, None]
+        total = total + (batch["features"] * w).sum(0)
+        squares = squares + (batch["features"] ** 2 * w).sum(0)
+        t_sum += float((batch["target"] * batch["weight"]).sum())
+        t_squares += float((batch["target"] ** 2 * batch["weight"]).sum())
+        count += int(batch["weight"].sum())
+    if count < 2:
+        raise ValueError(f"the training split has {count} nodes: generate more trees")
+    mean = total / count
+    scale = np.sqrt(np.maximum(squares / count - mean**2, 0.0))
+    t_mean = t_sum / count
+    t_scale = np.sqrt(max(t_squares / count - t_mean**2, 1e-12))
+    return {"input_mean": mean.astype(np.float32),
+            "input_scale": np.where(scale > 1e-6, scale, 1.0).astype(np.float32),
+            "output_mean": np.float32(t_mean), "output_scale": np.float32(t_scale),
+            "nodes": count}
+
+
+def build(config: TrainConfig, features: int) -> ValueNetwork:
+    return ValueNetwork(features, hidden=config.hidden, layers=config.layers,
+                        dropout=config.dropout, rngs=nnx.Rngs(config.seed))
+
+
+def _optimizer(model: ValueNetwork, config: TrainConfig, steps: int) -> nnx.Optimizer:
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, config.learning_rate, min(config.warmup_steps, max(steps // 2, 1)),
+        max(steps, 2), end_value=config.learning_rate * 0.01)
+    transform = optax.chain(optax.clip_by_global_norm(config.clip_norm),
+                            optax.adamw(schedule, weight_decay=config.weight_decay))
+    return nnx.Optimizer(model, transform, wrt=nnx.Param)
+
+
+def _normalised_error(model, batch):
+    scale = model.output_scale[...]
+    error = (model(batch["features"]) - batch["target"]) / scale
+    return jnp.sum(batch["weight"] * error**2) / jnp.maximum(jnp.sum(batch["weight"]), 1.0)
+
+
+@nnx.jit
+def _train_step(model: ValueNetwork, optimizer: nnx.Optimizer, batch) -> jax.Array:
+    loss, grads = nnx.value_and_grad(_normalised_error)(model, batch)
+    optimizer.update(model, grads)
+    return loss
+
+
+@nnx.jit
+def _predict(model: ValueNetwork, features: jax.Array) -> jax.Array:
+    return model(features)
+
+
+def evaluate(model: ValueNetwork, data: TreeDataset, select: NodeFilter,
+             batch_size: int = 4096) -> dict:
+    """Validation figures: MSE and RMSE [cost units], R², RMSE per depth, node count."""
+    model.eval()
+    errors, targets, depths = [], [], []
+    for batch in data.batches(batch_size, select, shuffle=False):
+        keep = batch["weight"] > 0
+        prediction = np.asarray(_predict(model, jnp.asarray(batch["features"])))
+        errors.append((prediction - batch["target"])[keep])
+        targets.append(batch["target"][keep])
+        depths.append(batch["depth"][keep])
+    model.train()
+    if not errors:
+        return {"nodes": 0, "mse": float("nan"), "rmse": float("nan"), "r2": float("nan"),
+                "rmse_per_depth": {}}
+    error, target, depth = map(np.concatenate, (errors, targets, depths))
+    mse = float(np.mean(error**2))
+    variance = float(np.var(target))
+    return {"nodes": int(len(error)), "mse": mse, "rmse": float(np.sqrt(mse)),
+            "r2": 1.0 - mse / variance if variance > 0 else float("nan"),
+            "rmse_per_depth": {int(d): float(np.sqrt(np.mean(error[depth == d] ** 2)))
+                               for d in np.unique(depth)}}
+
+
+def _manager(folder: str) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(os.path.abspath(folder),
+                                 options=ocp.CheckpointManagerOptions(max_to_keep=1,
+                                                                      create=True))
+
+
+def _weights(model: ValueNetwork):
+    return nnx.state(model, nnx.Not(nnx.RngState))
+
+
+def save(folder: str, step: int, model: ValueNetwork, optimizer: nnx.Optimizer | None,
+         meta: dict) -> None:
+    """An Orbax checkpoint of the weights (normalisation included), the optimizer state and the
+    metadata (format, architecture, config, epoch, metrics)."""
+    items = {"weights": ocp.args.StandardSave(nnx.to_pure_dict(_weights(model))),
+             "meta": ocp.args.JsonSave({"format": CHECKPOINT_FORMAT, **meta})}
+    if optimizer is not None:
+        items["optimizer"] = ocp.args.StandardSave(nnx.to_pure_dict(nnx.state(optimizer)))
+    manager = _manager(folder)
+    manager.save(step, args=ocp.args.Composite(**items), force=True)
+    manager.wait_until_finished()
+    manager.close()
+
+
+def _read_meta(folder: str) -> tuple[ocp.CheckpointManager, int, dict]:
+    if not os.path.isdir(folder):
+        raise CheckpointError(f"no checkpoint at {folder}")
+    manager = _manager(folder)
+    step = manager.latest_step()
+    if step is None:
+        raise CheckpointError(f"{folder} holds no checkpoint")
+    try:
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    except Exception as err:                  # Orbax raises many kinds for damaged files
+        raise CheckpointError(f"cannot read the checkpoint in {folder}: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{folder} is not a mcts-gait value-function checkpoint")
+    return manager, step, meta
+
+
+def restore(folder: str, model: ValueNetwork, optimizer: nnx.Optimizer | None = None) -> dict:
+    """Loads a checkpoint into ``model`` (and ``optimizer``); returns its metadata. Raises
+    CheckpointError if it is missing, damaged, or of another architecture than ``model``."""
+    manager, step, meta = _read_meta(folder)
+    expected = {"features": model.input_mean[...].shape[0], "hidden": model.output.in_features,
+                "layers": len(model.hidden)}
+    found = {k: meta["architecture"].get(k) for k in expected}
+    if found != expected:
+        raise CheckpointError(f"{folder} holds a network of architecture {found}, not "
+                              f"{expected}")
+    items = {"weights": ocp.args.StandardRestore(nnx.to_pure_dict(_weights(model)))}
+    if optimizer is not None:
+        items["optimizer"] = ocp.args.StandardRestore(nnx.to_pure_dict(nnx.state(optimizer)))
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(**items))
+    except Exception as err:
+        raise CheckpointError(f"the checkpoint in {folder} is damaged: {err}") from err
+    finally:
+        manager.close()
+    weights = _weights(model)
+    nnx.replace_by_pure_dict(weights, restored["weights"])
+    nnx.update(model, weights)
+    if optimizer is not None:
+        opt_state = nnx.state(optimizer)
+        nnx.replace_by_pure_dict(opt_state, restored["optimizer"])
+        nnx.update(optimizer, opt_state)
+    return meta
+
+
+def load(folder: str) -> tuple[ValueNetwork, dict]:
+    """The network of a checkpoint (in evaluation mode) and its metadata."""
+    _, _, meta = _read_meta(folder)
+    arch = meta["architecture"]
+    model = ValueNetwork(arch["features"], hidden=arch["hidden"], layers=arch["layers"],
+                         dropout=arch["dropout"], rngs=nnx.Rngs(0))
+    restore(folder, model)
+    model.eval()
+    return model, meta
+
+
+def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = False,
+        on_epoch: Callable[[dict], None] | None = None,
+        stop_after_epochs: int | None = None) -> dict:
+    """Trains (or, with ``resume``, continues from ``out/latest``); returns the last epoch's
+    metrics row. ``stop_after_epochs`` ends this call early (for tests)."""
+    train_filter, val_filter = _filters(config)
+    stats = statistics(data, train_filter)
+    steps_per_epoch = max(1, -(-stats["nodes"] // config.batch_size))
+    model = build(config, data.feature_size)
+    for name in ("input_mean", "input_scale", "output_mean", "output_scale"):
+        getattr(model, name)[...] = jnp.asarray(stats[name])
+    optimizer = _optimizer(model, config, steps_per_epoch * config.epochs)
+    os.makedirs(out, exist_ok=True)
+    latest, best = os.path.join(out, "latest"), os.path.join(out, "best")
+    first_epoch, best_mse, rows = 0, float("inf"), []
+    if resume and os.path.isdir(latest):
+        meta = restore(latest, model, optimizer)
+        first_epoch, best_mse, rows = meta["epoch"] + 1, meta["best_val_mse"], meta["history"]
+    meta_base = {"architecture": config.architecture(data.feature_size),
+                 "config": dataclasses.asdict(config), "depth_limit": data.depth_limit,
+                 "dataset": {"folders": [os.path.abspath(f) for f in data.folders],
+                             "trees": data.trees, "nodes": data.nodes,
+                             "train_nodes": stats["nodes"]}}
+    done = 0
+    for epoch in range(first_epoch, config.epochs):
+        if stop_after_epochs is not None and done >= stop_after_epochs:
+            break
+        nnx.reseed(model, default=config.seed * 100_003 + epoch)
+        model.train()
+        losses = []
+        for batch in data.batches(config.batch_size, train_filter, shuffle=True,
+                                  seed=config.seed * 100_003 + epoch):
+            losses.append(float(_train_step(model, optimizer,
+                                            {k: jnp.asarray(v) for k, v in batch.items()
+                                             if k != "depth"})))
+        validation = evaluate(model, data, val_filter)
+        row = {"epoch": epoch, "train_loss": float(np.mean(losses)),
+               "val_mse": validation["mse"], "val_rmse": validation["rmse"],
+               "val_r2": validation["r2"], "val_nodes": validation["nodes"],
+               "val_rmse_per_depth": validation["rmse_per_depth"]}
+        rows.append(row)
+        improved = validation["mse"] < best_mse or not np.isfinite(best_mse)
+        best_mse = min(best_mse, validation["mse"]) if np.isfinite(validation["mse"]) \
+            else best_mse
+        meta = {**meta_base, "epoch": epoch, "best_val_mse": best_mse, "history": rows}
+        if improved:
+            save(best, epoch, model, None, meta)
+        save(latest, epoch, model, optimizer, meta)
+        write_metrics(rows, out)
+        if on_epoch is not None:
+            on_epoch(row)
+        done += 1
+    return rows[-1] if rows else {}
+
+
+def write_metrics(rows: list[dict], out: str) -> None:
+    """``metrics.csv`` and ``loss.png`` of the epochs so far."""
+    columns = ["epoch", "train_loss", "val_mse", "val_rmse", "val_r2", "val_nodes"]
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns + ["val_rmse_per_depth"])
+        for row in rows:
+            writer.writerow([row[c] for c in columns] + [json.dumps(row["val_rmse_per_depth"])])
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figure, axis = plt.subplots(figsize=(5, 3.2))
+    epochs = [r["epoch"] for r in rows]
+    axis.plot(epochs, [r["train_loss"] for r in rows], label="train (standardised MSE)")
+    scale = [r["val_mse"] for r in rows]
+    axis.plot(epochs, scale, label="validation MSE [cost²]")
+    axis.set_yscale("log")
+    axis.set_xlabel("epoch")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(os.path.join(out, "loss.png"), dpi=110)
+    plt.close(figure)
