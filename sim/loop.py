@@ -60,7 +60,7 @@ class Simulation:
     def _build_functions(self):
         setup, cfg, sim = self.setup, self.config.controller, self.config.sim
         dt = sim.timestep
-        settle = schedule.steps(sim.settle_time, dt)
+        settle = int(schedule.steps(sim.settle_time, dt))
         push = schedule.Push.create(sim.push.force, sim.push.duration, sim.push.interval,
                                     sim.push.swing_phase, dt)
 
@@ -79,9 +79,19 @@ class Simulation:
             return (state, torques, timing, started, pushing,
                     schedule.fallen(measurement, sim.fall_height))
 
-        self._control = control
+        # jit keys its cache on whether arguments are committed to a device; committing every
+        # argument keeps the warm-up's compilations valid for the run (no compile mid-run).
+        device = jax.devices()[0]
+
+        def committed(function):
+            return functools.wraps(function)(
+                lambda *args, **kwargs: function(*jax.device_put(args, device), **kwargs))
+
+        self._control = committed(control)
         self._settle, self._push = settle, push
-        self._problem = jax.jit(functools.partial(controller.mpc_problem, setup=setup))
+        self._problem = committed(jax.jit(functools.partial(controller.mpc_problem,
+                                                             setup=setup)))
+        self._committed = lambda tree: jax.device_put(tree, device)
 
     # -- the physics side -------------------------------------------------------------------
 
@@ -131,7 +141,7 @@ class Simulation:
         stand = controller.make_gait(0.0, self.setup.mpc.dt, jnp.ones((1, 4), bool))
         gait, plan_gait = stand, None
         steps = int(round(cfg.duration / cfg.timestep))
-        settle = int(self._settle)
+        settle = self._settle
         timing = schedule.init_schedule(settle, self._push)
         fell, fall_time, interrupted = False, None, False
         key = jax.random.key(self.seed)
@@ -207,7 +217,9 @@ class Simulation:
         """One plan from the executed contact state; returns (gait, plan gait, failed, seconds,
         result)."""
         cfg, planner = self.config.sim, self.config.planner
-        root = search.Root(self._problem(state, measurement, command), state.phase)
+        root = self._committed(search.Root(self._problem(state, measurement, command),
+                                           state.phase))
+        key = self._committed(key)
         start = time.perf_counter()
         value = dict(value_params=self.value_params, value_fn=self.value_fn)
         if cfg.realtime:
@@ -241,11 +253,13 @@ class Simulation:
             jax.block_until_ready(self._control(state, timing, jnp.asarray(0, jnp.int32),
                                                 measurement, gait, command, with_mpc=with_mpc))
         if self.config.sim.gait == "mcts":
-            self._replan(jax.random.key(0), state, measurement, command, None, 0.0)
+            key = self._committed(jax.random.key(0))
+            self._replan(key, state, measurement, command, None, 0.0)
             if self.config.sim.realtime:
-                root = search.Root(self._problem(state, measurement, command), state.phase)
+                root = self._committed(search.Root(self._problem(state, measurement, command),
+                                                   state.phase))
                 for share in (0.0, 1.0):         # both phases of a hybrid search compile
-                    search.plan_with_budget(jax.random.key(0), root, config=self.config.planner,
+                    search.plan_with_budget(key, root, config=self.config.planner,
                                             setup=self.setup, budget=1e3, value_only_after=share,
                                             value_params=self.value_params,
                                             value_fn=self.value_fn)
