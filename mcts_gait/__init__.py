@@ -1,7 +1,8 @@
 """mcts-gait: non-gaited quadruped locomotion with Monte-Carlo tree search, in JAX.
 
 The command line (``mcts-gait``) lives in :mod:`mcts_gait.cli`; the shipped YAML configs in
-``mcts_gait/configs/`` (package data), found by :func:`config_path`.
+``mcts_gait/configs/`` (package data), found by :func:`config_path`, and the shipped value
+function in ``mcts_gait/value_function/`` (:data:`VALUE_FUNCTION`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ except metadata.PackageNotFoundError:          # run from a source tree that is 
     __version__ = "0+unknown"
 
 CONFIGS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
+# The shipped value function (an Orbax checkpoint of ``mcts-gait train``; README: what it saw).
+VALUE_FUNCTION = os.path.join(os.path.dirname(os.path.abspath(__file__)), "value_function")
 
 
 def shipped_configs() -> list[str]:

@@ -177,7 +177,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="gait source: vanilla MCTS, hybrid (rollouts + value function) or "
                           "value function alone (both under the 80 ms budget), or a trot")
     run.add_argument("--checkpoint", metavar="DIR",
-                     help="value-function checkpoint for --planner hybrid|vf (sim.value_function)")
+                     help="value-function checkpoint for --planner hybrid|vf (default: the "
+                          "shipped one, mcts_gait/value_function)")
     run.add_argument("--duration", type=float, help="simulated seconds (sim.duration)")
     run.add_argument("--out", default=os.path.join("runs", "latest"),
                      help="folder for metrics.json, figures, the log and the video "

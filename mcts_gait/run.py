@@ -11,6 +11,7 @@ import json
 import os
 import time
 
+from mcts_gait import VALUE_FUNCTION
 from mpc_jax.config import to_dict
 from sim.config import RunConfig
 
@@ -27,11 +28,10 @@ def overrides(args) -> list[str]:
         items += ["sim.gait=mcts", "sim.realtime=true"]
         if args.planner == "vf":
             items.append("planner.rollouts=0")
-        if not args.checkpoint:
-            raise ValueError(f"--planner {args.planner} needs --checkpoint (a value-function "
-                             "checkpoint: mcts-gait train's OUT/best)")
-    if getattr(args, "checkpoint", None):
-        items.append(f"sim.value_function={os.path.abspath(args.checkpoint)}")
+        checkpoint = args.checkpoint or VALUE_FUNCTION
+        items.append(f"sim.value_function={os.path.abspath(checkpoint)}")
+    elif getattr(args, "checkpoint", None):
+        raise ValueError("--checkpoint is for --planner hybrid or vf")
     if args.duration is not None:
         items.append(f"sim.duration={args.duration}")
     return items

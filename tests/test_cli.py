@@ -128,6 +128,12 @@ def test_a_wheel_ships_the_configs(tmp_path):
     names = zipfile.ZipFile(tmp_path / wheel).namelist()
     assert "mcts_gait/configs/demo.yaml" in names and "mcts_gait/configs/mpc.yaml" in names
     assert "sim/assets/aliengo.xml" in names
+    assert "mcts_gait/configs/generate.yaml" in names
+    shipped = [n[len("mcts_gait/"):] for n in names if n.startswith("mcts_gait/value_function/")]
+    here = [os.path.relpath(os.path.join(root, f), os.path.join(ROOT, "mcts_gait"))
+            for root, _, files in os.walk(os.path.join(ROOT, "mcts_gait", "value_function"))
+            for f in files]
+    assert sorted(shipped) == sorted(here) and here        # the whole Orbax checkpoint
 
 
 def _start_run(tmp_path, *extra):

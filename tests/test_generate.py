@@ -21,7 +21,7 @@ from train import dataset
 from train.generate import generate, load_generate_config
 
 TINY = ["planner.rollouts=2", "planner.max_expansions=4", "planner.capacity=65",
-        "episode.settle_time=0.08", "dataset.rounds_per_shard=2"]
+        "episode.settle_time=0.08", "episode.duration=0.24", "dataset.rounds_per_shard=2"]
 TREES = 8          # 2 robots × 2 rounds per shard: 2 shards
 
 
@@ -102,6 +102,9 @@ def test_a_generated_dataset_reads_back(tiny_dataset):
     summary = dataset.summary(str(out))
     assert summary["trees"] == result["trees"] and summary["damaged"] == []
     assert summary["robots_with_trees"] == 2 and summary["schema"] == dataset.SCHEMA_VERSION
+    assert summary["episodes"] >= 4                  # 0.24 s episodes: robots were reset
+    times = np.concatenate([a["time"] for a in dataset.TreeDataset(str(out)).shards()])
+    assert times.max() < 0.24 and times.min() >= 0.08   # planned while walking, per episode
     data = dataset.TreeDataset(str(out))
     assert data.feature_size == 30 + 4 * 8
     for arrays in data.shards():

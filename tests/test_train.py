@@ -112,3 +112,16 @@ def test_damaged_or_foreign_checkpoints_are_refused(tmp_path):
 def dataclasses_replace(config, **changes):
     import dataclasses
     return dataclasses.replace(config, **changes)
+
+
+def test_the_shipped_value_function_loads_and_fits_the_planner():
+    from mcts_gait import VALUE_FUNCTION
+    from mcts_jax import value
+    from mcts_jax.search import PlannerConfig
+    model, meta = load(VALUE_FUNCTION)
+    depth = PlannerConfig().depth
+    assert meta["depth_limit"] == depth
+    assert meta["architecture"] == {"features": value.feature_size(depth), "hidden": 512,
+                                    "layers": 3, "dropout": 0.1}
+    features = jnp.zeros((3, value.feature_size(depth)))
+    assert np.isfinite(np.asarray(model(features))).all()
