@@ -130,11 +130,16 @@ class RunConfig:
 def load_run_config(path: str | os.PathLike | None = None,
                     overrides: Sequence[str] = ()) -> RunConfig:
     """Reads a run config (default: the shipped ``demo.yaml``; a bare name such as ``demo``
-    names a shipped config), with ``section.key=value`` overrides. A relative ``model`` path is
-    taken relative to the config file, or to the current directory when an override sets it."""
-    path = config_path(path)
+    names a shipped config), with ``section.key=value`` overrides (see :func:`load_config`)."""
+    return load_config(config_path(path), RunConfig, overrides)
+
+
+def load_config(path: str | os.PathLike, schema: type, overrides: Sequence[str] = ()):
+    """A config file with a ``model`` key into ``schema``, with overrides. A relative ``model``
+    path is taken relative to the config file, or to the current directory when an override
+    sets it."""
     parsed = parse_overrides(overrides)
-    config = load_yaml(path, RunConfig, parsed)
+    config = load_yaml(path, schema, parsed)
     if config.model and not os.path.isabs(config.model):
         base = os.getcwd() if "model" in parsed else os.path.dirname(os.path.abspath(path))
         config = dataclasses.replace(config, model=os.path.join(base, config.model))

@@ -34,13 +34,9 @@ class Simulation:
     def __init__(self, config: RunConfig, seed: int = 0):
         self.config = config
         self.seed = seed
-        spec = robot.load_spec(config.model or None)
         self.terrain = Terrain(config.terrain)
-        self.terrain.add_to(spec)
-        spec.option.timestep = config.sim.timestep
-        self.model = spec.compile()
-        self.index = robot.index(self.model)
-        params = robot.srb_params(self.model, self.index)
+        self.model, self.index, params = robot.compile_world(config.model or None, self.terrain,
+                                                             config.sim.timestep)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.data = mujoco.MjData(self.model)
         self.value_fn, self.value_params = None, None

@@ -222,14 +222,10 @@ class BatchSimulation:
         self.robots, self.config = robots, config
         self.planner, self.episode = config.planner, config.episode
         self.controller_config, self.randomization = config.controller, config.randomize
-        spec = robot.load_spec(config.model or None)
         self.terrain = Terrain(config.terrain)
-        self.terrain.add_to(spec)
-        spec.option.timestep = config.episode.timestep
-        self.model = spec.compile()
-        self.index = robot.index(self.model)
-        self.setup = MPCSetup(robot=robot.srb_params(self.model, self.index), mpc=config.mpc,
-                              solver=config.solver)
+        self.model, self.index, params = robot.compile_world(config.model or None, self.terrain,
+                                                             config.episode.timestep)
+        self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.mjx_model = mjx.put_model(self.model)
         data = mujoco.MjData(self.model)
         data.qpos[:] = robot.standing_qpos(self.model, self.index,

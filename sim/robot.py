@@ -98,6 +98,17 @@ def index(model: mujoco.MjModel) -> RobotIndex:
                       actuators, feet, np.array(foot_geoms), limits)
 
 
+def compile_world(path: str | os.PathLike | None, terrain, timestep: float):
+    """The robot of ``path`` (None: the shipped Aliengo) on ``terrain`` (a ``sim.terrain.Terrain``)
+    at ``timestep``: (compiled model, its RobotIndex, single-rigid-body RobotParams)."""
+    spec = load_spec(path)
+    terrain.add_to(spec)
+    spec.option.timestep = timestep
+    model = spec.compile()
+    robot = index(model)
+    return model, robot, srb_params(model, robot)
+
+
 def standing_qpos(model: mujoco.MjModel, robot: RobotIndex,
                   ground_height: float = 0.0) -> np.ndarray:
     """qpos of the robot standing with joints (0, 0.9, −1.8) and its feet on the ground."""

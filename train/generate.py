@@ -23,8 +23,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mcts_gait import config_path
-from mpc_jax.config import load_yaml, parse_overrides
 from sim import mjx_loop, randomize
+from sim.config import load_config
 from train.dataset import DatasetWriter, episode_id
 
 
@@ -60,15 +60,10 @@ class GenerateConfig(mjx_loop.BatchConfig):
 
 def load_generate_config(path: str | os.PathLike | None = None,
                          overrides: Sequence[str] = ()) -> GenerateConfig:
-    """Reads a generate config (default: the shipped ``generate.yaml``) with overrides; a
-    relative ``model`` is taken relative to the file (or the current directory if overridden)."""
-    path = config_path(path if path is not None else "generate")
-    parsed = parse_overrides(overrides)
-    config = load_yaml(path, GenerateConfig, parsed)
-    if config.model and not os.path.isabs(config.model):
-        base = os.getcwd() if "model" in parsed else os.path.dirname(os.path.abspath(path))
-        config = dataclasses.replace(config, model=os.path.join(base, config.model))
-    return config
+    """Reads a generate config (default: the shipped ``generate.yaml``) with overrides (a
+    relative ``model`` as in ``sim.config.load_config``)."""
+    return load_config(config_path(path if path is not None else "generate"), GenerateConfig,
+                       overrides)
 
 
 def robot_sharding(robots: int, devices: Sequence[jax.Device] | None = None) -> NamedSharding:
