@@ -115,7 +115,7 @@ def test_shipped_configs_are_found_by_name_and_are_package_data():
     assert load_run_config("demo") == load_run_config()
     assert {"demo", "mpc"} <= set(mcts_gait.shipped_configs())
     with open(os.path.join(ROOT, "pyproject.toml")) as f:
-        assert 'mcts_gait = ["configs/*.yaml"]' in f.read()
+        assert '"configs/*.yaml"' in f.read()                  # package data (and the wheel test)
 
 
 def test_a_wheel_ships_the_configs(tmp_path):
