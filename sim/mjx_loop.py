@@ -26,7 +26,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
 with contextlib.redirect_stdout(io.StringIO()):    # mjx prints that the optional warp is absent
     from mujoco import mjx
@@ -73,11 +72,6 @@ class EpisodeConfig:
                              f"multiple of episode.mpc_every ({self.mpc_every})")
         if not self.timestep > 0 or not self.duration > self.settle_time >= 0:
             raise ValueError("episode: need timestep > 0 and duration > settle_time ≥ 0")
-
-    @property
-    def rounds(self) -> int:
-        """Planning rounds per episode."""
-        return int(np.ceil(self.duration / (self.plan_every * self.timestep)))
 
 
 @dataclasses.dataclass(frozen=True)
