@@ -324,11 +324,10 @@ class TreeDataset:
             order = rng.permutation(n) if shuffle else np.arange(n)
             whole = n - n % batch_size
             for start in range(0, whole, batch_size):
-                yield _batch(merged, order[start:start + batch_size], batch_size,
-                             features)
+                yield _batch(merged, order[start:start + batch_size], batch_size)
             rest = order[whole:]
             if final and len(rest):
-                yield _batch(merged, rest, batch_size, features)
+                yield _batch(merged, rest, batch_size)
                 rest = rest[:0]
             return {k: v[rest] for k, v in merged.items()}
 
@@ -349,11 +348,11 @@ def features(root: np.ndarray, sequence: np.ndarray) -> np.ndarray:
     return np.asarray(jax.vmap(value.node_features)(root, sequence))
 
 
-def _batch(arrays, index, batch_size, features_fn):
+def _batch(arrays, index, batch_size):
     count = len(index)
     padded = np.concatenate([index, np.repeat(index[:1], batch_size - count)])
     weight = np.zeros(batch_size, np.float32)
     weight[:count] = 1.0
-    return {"features": features_fn(arrays["root"][padded], arrays["sequence"][padded]),
+    return {"features": features(arrays["root"][padded], arrays["sequence"][padded]),
             "target": arrays["target"][padded], "depth": arrays["depth"][padded],
             "weight": weight}
