@@ -20,7 +20,7 @@ import numpy as np
 from flax import nnx
 
 from mcts_gait.bench_qp import median_time, walking_root
-from mcts_jax import contact, exhaustive, search, simulate, value
+from mcts_jax import contact, evaluators, exhaustive, search, simulate, value
 from mpc_jax.mpc import MPCSetup
 from train.model import ValueNetwork, value_function
 
@@ -86,16 +86,18 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
     if use_value:
         network = ValueNetwork(value.feature_size(config.depth), rngs=nnx.Rngs(0))
         value_fn, params = value_function(network)
+    evaluator = evaluators.for_planner(config, setup, value_fn)
+    late = evaluators.late_for_planner(config, value_fn)
     start = time.perf_counter()
     jax.block_until_ready(search.plan(jax.random.key(0), root, params, config=config,
-                                      setup=setup, value_fn=value_fn))
+                                      setup=setup, evaluator=evaluator))
     compile_time = time.perf_counter() - start
     times, results = [], []
     for i in range(repeats):
         start = time.perf_counter()
         result = jax.block_until_ready(search.plan(jax.random.key(i + 1), root, params,
                                                    config=config, setup=setup,
-                                                   value_fn=value_fn))
+                                                   evaluator=evaluator))
         times.append(time.perf_counter() - start)
         results.append(jax.tree.map(np.asarray, result))
     expansions = np.array([int(r.expansions) for r in results])
@@ -111,12 +113,14 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
     # The control loop's budgeted search (compiling both of its phases first).
     for fraction in (0.0, 1.0):
         search.plan_with_budget(jax.random.key(0), root, params, config=config, setup=setup,
-                                value_fn=value_fn, budget=1e3, value_only_after=fraction)
+                                evaluator=evaluator, late_evaluator=late, budget=1e3,
+                                late_after=fraction)
     budget_times, budget_status, budget_expansions, with_rollouts = [], [], [], []
     for i in range(repeats):
         start = time.perf_counter()
         result = search.plan_with_budget(jax.random.key(i + 1), root, params, config=config,
-                                         setup=setup, value_fn=value_fn, budget=budget)
+                                         setup=setup, evaluator=evaluator, late_evaluator=late,
+                                         budget=budget)
         jax.block_until_ready(result)
         budget_times.append(time.perf_counter() - start)
         budget_status.append(int(result.status))

@@ -8,8 +8,8 @@ timers); it can be ``jax.vmap``-ed over roots. The search repeats
   expanded; costs are taken relative to the parent's mean, so that c means the same whatever the
   scale of the costs;
 - expansion: add every child the timing rules allow (``contact.feasible_contacts``);
-- simulation: score each new child (``simulate``; all its rollouts and those of its siblings are
-  one batched QP solve), mixed with a value function if one is given (``value.mix``);
+- simulation: score the new children with an evaluator (``mcts_jax.evaluators``: the rollouts
+  of all of them one batched QP solve, a value function, or the hybrid mix of the two);
 - backpropagation: add the children's costs and visits to every ancestor (visit-weighted means),
 
 and stops when selection reaches a terminal node (depth H: converged), or at the expansion cap or
@@ -18,9 +18,9 @@ the tree's capacity (capped). The plan is the cheapest complete sequence any rol
 the cheapest rollout of its last node (``greedy``).
 
 ``plan_with_budget`` runs the same search in jitted chunks from Python and stops at a wall-clock
-budget (the control loop's 80 ms), returning the best plan found so far; with a value function it
-scores the nodes of the budget's second half by the value function alone, as the paper's hybrid
-planner does.
+budget (the control loop's 80 ms), returning the best plan found so far; it can switch to a
+second evaluator for the budget's second half (the paper's hybrid planner: the value function
+alone).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcts_jax import contact, simulate, value
+from mcts_jax import contact, evaluators
 from mcts_jax.tree import Tree, init_tree, update
 from mpc_jax import condensed
 from mpc_jax.mpc import MPCSetup
@@ -251,52 +251,34 @@ def candidates(tree: Tree, node: jax.Array, config: PlannerConfig) -> Candidates
 
 
 def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root: Root,
-           root_features: jax.Array, value_params: Any, *, config: PlannerConfig,
-           setup: MPCSetup, value_fn: value.ValueFunction | None) -> tuple[Tree, jax.Array]:
-    """Adds and simulates every feasible child of the ``active`` ones of ``nodes`` [K] (all
-    their rollouts in one batched QP solve), then backpropagates their costs.
+           params: Any, *, config: PlannerConfig,
+           evaluator: evaluators.Evaluator) -> tuple[Tree, jax.Array]:
+    """Adds every feasible child of the ``active`` ones of ``nodes`` [K], scores them all with
+    one call of ``evaluator`` and backpropagates their costs.
 
     Returns the tree and the number of QPs solved."""
     kids = jax.vmap(lambda n: candidates(tree, n, config))(nodes)               # [K, 16, …]
     feasible = kids.feasible & active[:, None]
-    flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]),
-                        (feasible, kids.actions, kids.states, kids.sequences))
-    per_child = lambda a: jnp.repeat(a, contact.NUM_CONTACTS, axis=0)  # noqa: E731
-    rollout_mean = completions = None
-    completion_cost = jnp.full(flat[0].shape, jnp.inf, jnp.float32)
-    qps = jnp.zeros((), jnp.int32)
-    if config.rollouts > 0:
-        rollout_mean, (completions, completion_cost), qps = _simulate_children(
-            key, per_child(kids.path), per_child(kids.depth), *flat[:3], root, config, setup)
-    value_cost = None
-    if value_fn is not None:
-        value_cost = value_fn(value_params, value.node_features(root_features, flat[3]))
-        value_cost = value_cost.reshape(-1).astype(jnp.float32)
-    if completions is None:
-        # Without rollouts a node's completion continues its contact to the horizon.
-        steps = jnp.arange(config.depth)
-        completions = jnp.where(steps[None] <= per_child(kids.depth)[:, None], flat[3],
-                                flat[1][:, None])
-    node_cost = value.mix(rollout_mean, value_cost, config.value_mix)
-    node_cost = jnp.where(jnp.isfinite(node_cost), node_cost, jnp.finfo(jnp.float32).max / 1e6)
-    unflat = lambda a: None if a is None else a.reshape(  # noqa: E731
-        (nodes.shape[0], contact.NUM_CONTACTS) + a.shape[1:])
-    costs = (unflat(node_cost), unflat(rollout_mean), unflat(value_cost), unflat(completions),
-             unflat(completion_cost))
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+    scores = evaluator(params, key, root, flat(kids.sequences), flat(feasible))
+    cost = jnp.where(jnp.isfinite(scores.cost), scores.cost, jnp.finfo(jnp.float32).max / 1e6)
+    per_node = jax.tree.map(lambda a: a.reshape((nodes.shape[0], contact.NUM_CONTACTS)
+                                                + a.shape[1:]),
+                            scores._replace(cost=cost, qps=jnp.zeros(cost.shape, jnp.int32)))
     for k in range(nodes.shape[0]):
-        one = jax.tree.map(lambda a, k=k: a[k], (kids, costs))
+        one = jax.tree.map(lambda a, k=k: a[k], (kids, per_node))
         tree = jax.lax.cond(active[k], functools.partial(_add_children, node=nodes[k]),
                             lambda tree, one: tree, tree, one)
-    return tree, qps
+    return tree, scores.qps
 
 
-def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
+def _add_children(tree: Tree, one: tuple[Candidates, evaluators.Evaluation], *,
+                  node: jax.Array) -> Tree:
     """Writes the scored candidate children of ``node`` into the tree and backpropagates."""
-    kids, (node_cost, rollout_mean, value_cost, completions, completion_cost) = one
+    kids, scores = one
     feasible, actions = kids.feasible, jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
     count = jnp.sum(feasible)
     slots = jnp.where(feasible, tree.node_count + jnp.cumsum(feasible) - 1, tree.capacity)
-    nan = jnp.full(contact.NUM_CONTACTS, jnp.nan, jnp.float32)
     tree = dataclasses.replace(
         tree,
         parent=update(tree.parent, jnp.broadcast_to(node, slots.shape), slots),
@@ -306,62 +288,18 @@ def _add_children(tree: Tree, one, *, node: jax.Array) -> Tree:
         state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state,
                            kids.states),
         visits=update(tree.visits, jnp.ones_like(slots), slots),
-        cost_sum=update(tree.cost_sum, node_cost, slots),
-        rollout_cost=update(tree.rollout_cost, nan if rollout_mean is None else rollout_mean,
-                            slots),
-        value_cost=update(tree.value_cost, nan if value_cost is None else value_cost, slots),
-        node_cost=update(tree.node_cost, node_cost, slots),
-        completion=update(tree.completion, completions, slots),
-        completion_cost=update(tree.completion_cost, completion_cost, slots),
+        cost_sum=update(tree.cost_sum, scores.cost, slots),
+        rollout_cost=update(tree.rollout_cost, scores.rollout_cost, slots),
+        value_cost=update(tree.value_cost, scores.value_cost, slots),
+        node_cost=update(tree.node_cost, scores.cost, slots),
+        completion=update(tree.completion, scores.completion, slots),
+        completion_cost=update(tree.completion_cost, scores.completion_cost, slots),
         children=tree.children.at[node].set(jnp.where(feasible, slots, Tree.UNVISITED)),
         expanded=tree.expanded.at[node].set(True),
         dead_end=tree.dead_end.at[node].set(count == 0),
         node_count=tree.node_count + count,
     )
-    return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, node_cost, 0.0)))
-
-
-def _simulate_children(key, paths, depths, feasible, actions, states, root, config, setup):
-    """(P̄ [C], (cheapest completion [C, H], its cost [C]), QPs solved) of the C candidate
-    children (slots of infeasible children: +inf and UNSET).
-
-    Only the feasible children are simulated: they are packed first and the rollouts run in the
-    smallest batch of ``config.child_buckets`` × M (times the expansions per step) that holds
-    them (one compiled solve per bucket size, chosen with ``lax.switch``).
-    """
-    total = feasible.shape[0]
-    order = jnp.argsort(~feasible, stable=True)                 # the feasible children first
-    count = jnp.sum(feasible)
-    solver = dataclasses.replace(setup.solver, max_iter=config.rollout_max_iter)
-
-    def bucket(size):
-        def run():
-            chosen = order[:size]
-            live = feasible[chosen]
-            full = simulate.complete(key, paths[chosen], depths[chosen], actions[chosen],
-                                     jax.tree.map(lambda a: a[chosen], states), config.rollouts,
-                                     config.tree_dt, config.timing)            # [size, M, H]
-            weights = jnp.repeat(live.astype(jnp.float32), config.rollouts)
-            costs = simulate.rollout_costs(
-                root.problem, root.timers, full.reshape(-1, config.depth), weights, setup,
-                config.tree_dt, config.swing_weight, config.reference_swing_time, solver)
-            totals = costs.total.reshape(size, config.rollouts)
-            best = jnp.take_along_axis(full, jnp.argmin(totals, axis=1)[:, None, None],
-                                       axis=1)[:, 0]
-            slots = jnp.where(live, chosen, total)
-            inf = jnp.full(total, jnp.inf, jnp.float32)
-            completion = jnp.full((total, config.depth), Tree.UNSET, jnp.int32)
-            statistic = jnp.min if config.rollout_statistic == "min" else jnp.mean
-            return (inf.at[slots].set(statistic(totals, axis=1), mode="drop"),
-                    completion.at[slots].set(best, mode="drop"),
-                    inf.at[slots].set(jnp.min(totals, axis=1), mode="drop"))
-        return run
-
-    per_step = total // contact.NUM_CONTACTS
-    sizes = sorted({b * per_step for b in config.child_buckets} | {total})
-    index = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), count), len(sizes) - 1)
-    mean, completion, best_cost = jax.lax.switch(index, [bucket(s) for s in sizes])
-    return mean, (completion, best_cost), jnp.asarray(sizes)[index] * config.rollouts
+    return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, scores.cost, 0.0)))
 
 
 def backpropagate(tree: Tree, node: jax.Array, visits: jax.Array, cost: jax.Array) -> Tree:
@@ -414,11 +352,9 @@ def select_many(tree: Tree, count: int, exploration: float,
     return jnp.stack(nodes)
 
 
-def _search(search: _Search, root: Root, value_params: Any, max_expansions: int, *,
-            config: PlannerConfig, setup: MPCSetup,
-            value_fn: value.ValueFunction | None) -> _Search:
+def _search(search: _Search, root: Root, params: Any, max_expansions: int, *,
+            config: PlannerConfig, evaluator: evaluators.Evaluator) -> _Search:
     """Runs the search loop for at most ``max_expansions`` more expansions (jittable)."""
-    features = value.root_features(root.problem, root.timers)
     stop_at = jnp.minimum(search.expansions + max_expansions, config.max_expansions)
     width = config.parallel_expansions
 
@@ -438,8 +374,8 @@ def _search(search: _Search, root: Root, value_params: Any, max_expansions: int,
         active = (status == Status.RUNNING) & ~terminal & ~repeated & (jnp.arange(width) < room)
         key, sub = jax.random.split(search.key)
         tree, qps = jax.lax.cond(status == Status.RUNNING, lambda: expand(
-            tree, nodes, active, sub, root, features, value_params, config=config, setup=setup,
-            value_fn=value_fn), lambda: (tree, jnp.zeros((), jnp.int32)))
+            tree, nodes, active, sub, root, params, config=config, evaluator=evaluator),
+            lambda: (tree, jnp.zeros((), jnp.int32)))
         expansions = search.expansions + jnp.sum(active)
         status = jnp.where((status == Status.RUNNING) & (expansions >= config.max_expansions),
                            Status.CAPPED, status)
@@ -498,67 +434,73 @@ def _result(search: _Search, config: PlannerConfig, setup: MPCSetup) -> PlanResu
                       search.expansions, tree.node_count, search.qps, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "setup", "value_fn"))
-def plan(key: jax.Array, root: Root, value_params: Any = None, *, config: PlannerConfig,
-         setup: MPCSetup, value_fn: value.ValueFunction | None = None) -> PlanResult:
+@functools.partial(jax.jit, static_argnames=("config", "setup", "evaluator"))
+def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfig,
+         setup: MPCSetup, evaluator: evaluators.Evaluator | None = None) -> PlanResult:
     """Plans the contact sequence from ``root`` (see the module doc).
 
     Args:
       key: PRNG key (the same key gives the same plan).
       root: MPC problem and contact timers now.
-      value_params: parameters of ``value_fn`` (any pytree; None without a value function).
+      params: the evaluator's parameters (e.g. value-function weights; None for rollouts).
       config: search settings (static); its horizon must be the MPC's.
       setup: robot, MPC and solver settings (static).
-      value_fn: optional value function ``(params, features [K, F]) -> costs [K]``.
+      evaluator: scores new nodes (``mcts_jax.evaluators``; static); default: rollouts,
+        ``evaluators.Rollouts(config, setup)``.
 
     Returns:
       A :class:`PlanResult`. ``jax.vmap`` over (key, root) plans for many robots at once.
     """
     config.check_mpc(setup.mpc)
     check_root(root, setup)
-    search = _search(_start(key, root, config), root, value_params, config.max_expansions,
-                     config=config, setup=setup, value_fn=value_fn)
+    evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
+    search = _search(_start(key, root, config), root, params, config.max_expansions,
+                     config=config, evaluator=evaluator)
     return _result(search, config, setup)
 
 
 _start_jit = jax.jit(_start, static_argnames=("config",))
-_search_jit = jax.jit(_search, static_argnames=("config", "setup", "value_fn"))
+_search_jit = jax.jit(_search, static_argnames=("config", "evaluator"))
 _result_jit = jax.jit(_result, static_argnames=("config", "setup"))
 
 
-def plan_with_budget(key: jax.Array, root: Root, value_params: Any = None, *,
+def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
                      config: PlannerConfig, setup: MPCSetup,
-                     value_fn: value.ValueFunction | None = None, budget: float = 0.08,
-                     chunk: int = 1, value_only_after: float = 0.5) -> PlanResult:
+                     evaluator: evaluators.Evaluator | None = None,
+                     late_evaluator: evaluators.Evaluator | None = None,
+                     late_after: float = 0.5, budget: float = 0.08,
+                     chunk: int = 1) -> PlanResult:
     """``plan`` under a wall-clock budget [s], as the control loop runs it.
 
     The search runs in jitted chunks of ``chunk`` expansions; a chunk starts only if the longest
     chunk of its phase so far would still fit in the budget (an expansion's cost depends on how
-    many children it scores, so the last one is a poor predictor). With a value function, once
-    ``value_only_after`` of the budget is spent, new nodes are scored by the value function alone
-    (no rollouts, as the paper's hybrid planner does when its time runs short), so the search can
-    still reach the horizon. Stops with status CAPPED when the budget ends first.
+    many children it scores, so the last one is a poor predictor). With a ``late_evaluator``,
+    once ``late_after`` of the budget is spent new nodes are scored by it instead (the paper's
+    hybrid planner switches to the value function alone when its time runs short, so the
+    search can still reach the horizon; ``evaluators.late_for_planner`` gives that one). Stops
+    with status CAPPED when the budget ends first.
 
-    The first call of each phase compiles (seconds): before the control loop starts, call it
-    once with a large budget and ``value_only_after=0`` and once with ``value_only_after=1``.
+    The first call of each evaluator compiles (seconds): before the control loop starts, call
+    it once with a large budget and ``late_after=1`` and once with ``late_after=0``.
     """
     config.check_mpc(setup.mpc)
     check_root(root, setup)
+    evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
     start = time.perf_counter()
     search = _start_jit(key, root, config=config)
-    phases = [(config, value_only_after * budget if value_fn is not None else budget)]
-    if value_fn is not None and config.rollouts > 0:
-        phases.append((dataclasses.replace(config, rollouts=0), budget))
+    phases = [(evaluator, budget if late_evaluator is None else late_after * budget)]
+    if late_evaluator is not None:
+        phases.append((late_evaluator, budget))
     steps = jnp.asarray(chunk, jnp.int32)
-    for phase_config, until in phases:
+    for phase_evaluator, until in phases:
         longest = 0.0
         while int(search.status) == Status.RUNNING and int(search.expansions) < \
                 config.max_expansions:
             now = time.perf_counter() - start
             if now + longest > until:
                 break
-            search = _search_jit(search, root, value_params, steps, config=phase_config,
-                                 setup=setup, value_fn=value_fn)
+            search = _search_jit(search, root, params, steps, config=config,
+                                 evaluator=phase_evaluator)
             jax.block_until_ready(search.status)
             longest = max(longest, time.perf_counter() - start - now)
     return _result_jit(search, config=config, setup=setup)

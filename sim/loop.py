@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mcts_jax import search
+from mcts_jax import evaluators, search
 from mpc_jax.mpc import MPCSetup
 from mpc_jax.reference import Command
 from sim import controller, robot, schedule
@@ -39,7 +39,7 @@ class Simulation:
                                                              config.sim.timestep)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.data = mujoco.MjData(self.model)
-        self.value_fn, self.value_params = None, None
+        value_fn, self.evaluator_params = None, None
         if config.sim.value_function:
             from train.model import value_function
             from train.train import CheckpointError, load
@@ -48,7 +48,9 @@ class Simulation:
                 raise CheckpointError(
                     f"{config.sim.value_function} was trained on trees of depth "
                     f"{meta['depth_limit']}, the planner's depth is {config.planner.depth}")
-            self.value_fn, self.value_params = value_function(network)
+            value_fn, self.evaluator_params = value_function(network)
+        self.evaluator = evaluators.for_planner(config.planner, self.setup, value_fn)
+        self.late_evaluator = evaluators.late_for_planner(config.planner, value_fn)
         self._jacobian = np.zeros((3, self.model.nv))
         self._limits = jnp.asarray(self.index.torque_limits)
         self._build_functions()
@@ -217,12 +219,14 @@ class Simulation:
                                            state.phase))
         key = self._committed(key)
         start = time.perf_counter()
-        value = dict(value_params=self.value_params, value_fn=self.value_fn)
         if cfg.realtime:
-            result = search.plan_with_budget(key, root, config=planner, setup=self.setup,
-                                             budget=cfg.plan_budget, **value)
+            result = search.plan_with_budget(key, root, self.evaluator_params, config=planner,
+                                             setup=self.setup, evaluator=self.evaluator,
+                                             late_evaluator=self.late_evaluator,
+                                             budget=cfg.plan_budget)
         else:
-            result = search.plan(key, root, config=planner, setup=self.setup, **value)
+            result = search.plan(key, root, self.evaluator_params, config=planner,
+                                 setup=self.setup, evaluator=self.evaluator)
         result = jax.block_until_ready(result)
         seconds = time.perf_counter() - start
         failed = int(result.status) == search.Status.FAILED or not bool(
@@ -254,11 +258,12 @@ class Simulation:
             if self.config.sim.realtime:
                 root = self._committed(search.Root(self._problem(state, measurement, command),
                                                    state.phase))
-                for share in (0.0, 1.0):         # both phases of a hybrid search compile
-                    search.plan_with_budget(key, root, config=self.config.planner,
-                                            setup=self.setup, budget=1e3, value_only_after=share,
-                                            value_params=self.value_params,
-                                            value_fn=self.value_fn)
+                for share in (0.0, 1.0):         # both evaluators of a hybrid search compile
+                    search.plan_with_budget(key, root, self.evaluator_params,
+                                            config=self.config.planner, setup=self.setup,
+                                            evaluator=self.evaluator,
+                                            late_evaluator=self.late_evaluator, budget=1e3,
+                                            late_after=share)
         return time.perf_counter() - start
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcts_jax import contact, search
+from mcts_jax import contact, evaluators, search
 from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 from mcts_jax.tree import Tree
 from mpc_jax.condensed import MPCConfig
@@ -142,7 +142,7 @@ def test_value_function_only_search_follows_the_value_function():
         root = roots(1, seed=10 + seed)[0]
         target = feasible_sequences(root.timers, vf_config)[-1]
         result = search.plan(jax.random.key(seed), root, jnp.asarray(target), config=vf_config,
-                             setup=SETUP, value_fn=target_indicator)
+                             setup=SETUP, evaluator=evaluators.ValueOnly(target_indicator))
         np.testing.assert_array_equal(contact.contact_index(result.sequence), target)
         assert int(result.status) == search.Status.CONVERGED
         assert int(result.qps) == 0
@@ -152,7 +152,7 @@ def test_hybrid_cost_mixes_rollouts_and_value():
     hybrid = dataclasses.replace(CONFIG, rollouts=4, value_mix=0.75)
     root = roots(1, seed=5)[0]
     result = search.plan(jax.random.key(1), root, jnp.float32(2.0), config=hybrid,
-                         setup=SETUP, value_fn=swing_count)
+                         setup=SETUP, evaluator=evaluators.for_planner(hybrid, SETUP, swing_count))
     tree = jax.tree.map(np.asarray, result.tree)
     simulated = np.arange(1, int(tree.node_count))
     np.testing.assert_allclose(tree.node_cost[simulated],
@@ -216,9 +216,11 @@ def test_budget_mode_finishes_with_the_value_function_alone():
     hybrid = dataclasses.replace(CONFIG, rollouts=4, capacity=1024, max_expansions=256)
     root = roots(1, seed=9)[0]
     target = feasible_sequences(root.timers, hybrid)[-1]
-    result = search.plan_with_budget(jax.random.key(0), root, jnp.asarray(target),
-                                     config=hybrid, setup=SETUP, value_fn=target_indicator,
-                                     budget=30.0, value_only_after=0.0)
+    result = search.plan_with_budget(
+        jax.random.key(0), root, jnp.asarray(target), config=hybrid, setup=SETUP,
+        evaluator=evaluators.for_planner(hybrid, SETUP, target_indicator),
+        late_evaluator=evaluators.late_for_planner(hybrid, target_indicator), budget=30.0,
+        late_after=0.0)
     tree = jax.tree.map(np.asarray, result.tree)
     simulated = np.arange(1, int(tree.node_count))
     assert np.all(np.isnan(tree.rollout_cost[simulated]))      # no rollout was run

@@ -1,0 +1,118 @@
+"""The evaluators the search scores nodes with: rollouts, value function alone, hybrid.
+
+``data/search_reference_trees.npz`` holds trees of the search as it was before the evaluators
+were split out of it (commit 4615968: the MPC scorer built into ``expand``, the value function
+threaded through ``plan``), for root 3 of ``test_planner.roots`` and key 7; the split must give
+the same trees.
+"""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcts_jax import contact, evaluators, search, simulate
+from tests.test_planner import CONFIG, SETUP, roots, swing_count
+
+REFERENCE = np.load(os.path.join(os.path.dirname(__file__), "data",
+                                 "search_reference_trees.npz"))
+CASES = {
+    "rollouts": (dataclasses.replace(CONFIG, rollouts=6), None, None),
+    "parallel": (dataclasses.replace(CONFIG, rollouts=6, parallel_expansions=2, capacity=80),
+                 None, None),
+    "hybrid": (dataclasses.replace(CONFIG, rollouts=4, value_mix=0.75), 2.0, swing_count),
+    "value": (dataclasses.replace(CONFIG, rollouts=0), 2.0, swing_count),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_the_evaluators_give_the_trees_of_the_search_before_the_split(name):
+    config, params, value_fn = CASES[name]
+    params = None if params is None else jnp.float32(params)
+    result = search.plan(jax.random.key(7), roots(1, seed=3)[0], params, config=config,
+                         setup=SETUP, evaluator=evaluators.for_planner(config, SETUP, value_fn))
+    tree = jax.tree.map(np.asarray, result.tree)
+    for field in ("parent", "action", "visits", "completion"):
+        np.testing.assert_array_equal(getattr(tree, field), REFERENCE[f"{name}.{field}"],
+                                      err_msg=field)
+    # With K = 2 an inactive second selection's 16 padding slots are built from its sequences
+    # now (before: from its tree node); padding is never scored, but it shares the batch's ADMM
+    # iterations with the real rollouts, so their costs agree to the solver's accuracy. Else
+    # the costs agree to float rounding (XLA compiles a different program, 50 ADMM iterations
+    # amplify the last bits).
+    rtol = 2e-3 if name == "parallel" else 1e-4
+    for field in ("node_cost", "rollout_cost", "value_cost", "completion_cost"):
+        np.testing.assert_allclose(getattr(tree, field), REFERENCE[f"{name}.{field}"],
+                                   rtol=rtol, err_msg=field)
+    np.testing.assert_array_equal(contact.contact_index(result.sequence),
+                                  REFERENCE[f"{name}.sequence"])
+    assert int(result.qps) == int(REFERENCE[f"{name}.qps"])
+
+
+def _sequences():
+    """Four depth-2 nodes from root 3 (feasible paths) and a padding slot."""
+    root = roots(1, seed=3)[0]
+    first = np.flatnonzero(np.asarray(contact.feasible_contacts(root.timers, CONFIG.timing)))
+    rows = []
+    for a in first[:2]:
+        state = contact.advance(root.timers, jnp.asarray(contact.CONTACTS[a]), CONFIG.tree_dt)
+        for b in np.flatnonzero(np.asarray(contact.feasible_contacts(state, CONFIG.timing)))[:2]:
+            rows.append([a, b, -1])
+    rows.append(rows[0])
+    return root, jnp.asarray(rows, jnp.int32), jnp.asarray([True] * 4 + [False])
+
+
+def test_rollouts_score_each_node_by_its_own_completions():
+    root, sequences, mask = _sequences()
+    config = dataclasses.replace(CONFIG, rollouts=5, rollout_statistic="mean")
+    scores = evaluators.Rollouts(config, SETUP)(None, jax.random.key(2), root, sequences, mask)
+    assert np.all(np.isinf(np.asarray(scores.cost)[~np.asarray(mask)]))
+    completion = np.asarray(scores.completion)
+    for k in range(4):
+        # The cheapest completion keeps the node's path, and its cost is the independent
+        # rollout cost of that sequence (exact QP: the shared-P model is of this batch, so the
+        # check allows the shared-model error).
+        np.testing.assert_array_equal(completion[k, :2], np.asarray(sequences)[k, :2])
+        alone = simulate.rollout_costs(root.problem, root.timers, jnp.asarray(completion[k:k + 1]),
+                                       jnp.ones(1), SETUP, config.tree_dt, config.swing_weight,
+                                       config.reference_swing_time)
+        np.testing.assert_allclose(float(scores.completion_cost[k]), float(alone.total[0]),
+                                   rtol=0.25)
+        assert float(scores.completion_cost[k]) <= float(scores.cost[k]) + 1e-4
+    assert int(scores.qps) >= 4 * config.rollouts
+
+
+def test_value_only_and_hybrid_mix_are_the_analytic_ones():
+    root, sequences, mask = _sequences()
+    config = dataclasses.replace(CONFIG, rollouts=5, value_mix=0.6)
+    key, params = jax.random.key(2), jnp.float32(3.0)
+    alone = evaluators.ValueOnly(swing_count)(params, key, root, sequences, mask)
+    rolled = evaluators.Rollouts(config, SETUP)(None, key, root, sequences, mask)
+    hybrid = evaluators.for_planner(config, SETUP, swing_count)(params, key, root, sequences,
+                                                                mask)
+    live = np.asarray(mask)
+    swings = [sum(int((~contact.CONTACTS[k]).sum()) for k in row if k >= 0)
+              for row in np.asarray(sequences)]
+    np.testing.assert_allclose(np.asarray(alone.cost)[live], 3.0 * np.array(swings)[live])
+    assert int(alone.qps) == 0 and np.all(np.isnan(np.asarray(alone.rollout_cost)))
+    np.testing.assert_allclose(np.asarray(hybrid.cost)[live],
+                               0.6 * np.asarray(rolled.cost)[live]
+                               + 0.4 * np.asarray(alone.cost)[live], rtol=1e-6)
+    np.testing.assert_array_equal(hybrid.completion, rolled.completion)
+    # Without rollouts a node's completion holds its last contact to the horizon.
+    np.testing.assert_array_equal(np.asarray(alone.completion)[:, 2],
+                                  np.asarray(sequences)[:, 1])
+
+
+def test_the_planner_config_picks_the_evaluator():
+    assert isinstance(evaluators.for_planner(CONFIG, SETUP), evaluators.Rollouts)
+    vf = dataclasses.replace(CONFIG, rollouts=0)
+    assert isinstance(evaluators.for_planner(vf, SETUP, swing_count), evaluators.ValueOnly)
+    assert isinstance(evaluators.for_planner(CONFIG, SETUP, swing_count), evaluators.Hybrid)
+    assert evaluators.late_for_planner(CONFIG, swing_count) == evaluators.ValueOnly(swing_count)
+    assert evaluators.late_for_planner(CONFIG) is None
+    with pytest.raises(ValueError, match="rollouts ≥ 1"):
+        evaluators.for_planner(vf, SETUP)
