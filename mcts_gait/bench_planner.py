@@ -22,7 +22,7 @@ from flax import nnx
 from mcts_gait.bench_qp import median_time, walking_root
 from mcts_jax import contact, evaluators, exhaustive, search, simulate, value
 from mpc_jax.mpc import MPCSetup
-from train.model import ValueNetwork, value_function
+from train.model import ValueNetwork, network_function
 
 PUSH_VELOCITY = 0.6
 
@@ -85,7 +85,7 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
     value_fn = params = None
     if use_value:
         network = ValueNetwork(value.feature_size(config.depth), rngs=nnx.Rngs(0))
-        value_fn, params = value_function(network)
+        value_fn, params = network_function(network)
     evaluator = evaluators.for_planner(config, setup, value_fn)
     late = evaluators.late_for_planner(config, value_fn)
     start = time.perf_counter()

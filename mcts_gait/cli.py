@@ -157,8 +157,12 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="dataset folder (the same command continues it)")
     gen.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
-    train = commands.add_parser("train", help="train the value function on tree datasets")
+    train = commands.add_parser("train", help="train the value function (or the action "
+                                              "policy) on tree datasets")
     train.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
+    train.add_argument("--model", choices=("vf", "ap"), default="vf",
+                       help="vf: the value function (node cost); ap: the action-policy "
+                            "baseline (the planner's next contact) (default: vf)")
     train.add_argument("--out", required=True,
                        help="folder of the checkpoints (latest/, best/), metrics.csv, loss.png")
     train.add_argument("--epochs", type=_positive_int, help="epochs (train.epochs)")
@@ -173,12 +177,14 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
                           f"({', '.join(shipped_configs())}; default: demo)")
-    run.add_argument("--planner", choices=("mcts", "hybrid", "vf", "trot"),
-                     help="gait source: vanilla MCTS, hybrid (rollouts + value function) or "
-                          "value function alone (both under the 80 ms budget), or a trot")
+    run.add_argument("--planner", choices=("mcts", "hybrid", "vf", "ap", "trot"),
+                     help="gait source: vanilla MCTS, hybrid (rollouts + value function), "
+                          "value function alone or the action policy (the learned ones under "
+                          "the 80 ms budget), or a trot")
     run.add_argument("--checkpoint", metavar="DIR",
-                     help="value-function checkpoint for --planner hybrid|vf (default: the "
-                          "shipped one, mcts_gait/value_function)")
+                     help="network checkpoint: the value function of --planner hybrid|vf "
+                          "(default: the shipped one, mcts_gait/value_function) or the action "
+                          "policy of --planner ap (required)")
     run.add_argument("--duration", type=float, help="simulated seconds (sim.duration)")
     run.add_argument("--out", default=os.path.join("runs", "latest"),
                      help="folder for metrics.json, figures, the log and the video "
@@ -313,6 +319,7 @@ def _train(args) -> int:
     overrides = parse_overrides(args.set or [])
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
+    overrides["model"] = args.model
     try:
         config = from_dict(TrainConfig, overrides, source="--set")
     except ValueError as err:

@@ -30,8 +30,14 @@ def overrides(args) -> list[str]:
             items.append("planner.rollouts=0")
         checkpoint = args.checkpoint or VALUE_FUNCTION
         items.append(f"sim.value_function={os.path.abspath(checkpoint)}")
+    elif args.planner == "ap":
+        if not args.checkpoint:
+            raise ValueError("--planner ap needs --checkpoint: an action-policy checkpoint "
+                             "(mcts-gait train --model ap --out DIR writes DIR/best)")
+        items += ["sim.gait=policy", "sim.realtime=true",
+                  f"sim.policy={os.path.abspath(args.checkpoint)}"]
     elif getattr(args, "checkpoint", None):
-        raise ValueError("--checkpoint is for --planner hybrid or vf")
+        raise ValueError("--checkpoint is for --planner hybrid, vf or ap")
     if args.duration is not None:
         items.append(f"sim.duration={args.duration}")
     return items
@@ -45,7 +51,7 @@ def main(args, config: RunConfig) -> int:
     if os.path.exists(os.path.join(args.out, "metrics.json")):
         print(f"replacing the previous run in {args.out}", flush=True)
     simulation = loop.Simulation(config, seed=args.seed)
-    what = "the controller" + (" and the planner" if config.sim.gait == "mcts" else "")
+    what = "the controller" + (" and the planner" if config.sim.gait != "trot" else "")
     print(f"compiling {what} …", flush=True)
     with exit_on_interrupt(f"while compiling {what}"):
         compile_seconds = simulation.warm_up()

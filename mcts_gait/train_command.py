@@ -1,4 +1,5 @@
-"""``mcts-gait train``: fit the value function on tree datasets, with a progress bar per epoch."""
+"""``mcts-gait train``: fit the value function (or the action policy) on tree datasets, with a
+progress bar per epoch."""
 
 from __future__ import annotations
 
@@ -12,16 +13,21 @@ from train.train import TrainConfig, fit
 def main(args, config: TrainConfig) -> int:
     from tqdm import tqdm
     data = TreeDataset(args.data)
-    print(f"train: {data.trees} trees, {data.nodes} nodes from {len(data.folders)} dataset(s) → "
-          f"{args.out}", flush=True)
+    what = "value function" if config.model == "vf" else "action policy"
+    print(f"train the {what}: {data.trees} trees, {data.nodes} nodes from {len(data.folders)} "
+          f"dataset(s) → {args.out}", flush=True)
     bar = None if args.no_progress else tqdm(total=config.epochs, unit="epoch", desc="epochs")
     resumed = args.resume and os.path.isdir(os.path.join(args.out, "latest"))
 
     def on_epoch(row: dict) -> None:
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(train=f"{row['train_loss']:.3g}", val_rmse=f"{row['val_rmse']:.3g}",
-                            r2=f"{row['val_r2']:.2f}")
+            if config.model == "vf":
+                bar.set_postfix(train=f"{row['train_loss']:.3g}",
+                                val_rmse=f"{row['val_rmse']:.3g}", r2=f"{row['val_r2']:.2f}")
+            else:
+                bar.set_postfix(train=f"{row['train_loss']:.3g}", val=f"{row['val_loss']:.3g}",
+                                accuracy=f"{row['val_accuracy']:.2f}")
 
     if bar is not None and resumed:
         from train.train import _read_meta

@@ -406,13 +406,18 @@ def check_root(root: Root, setup: MPCSetup) -> None:
                              f"got {list(shape)}")
 
 
-def _start(key: jax.Array, root: Root, config: PlannerConfig) -> _Search:
-    tree = init_tree(root.timers, config.capacity, config.depth)
+def valid_root(root: Root) -> jax.Array:
+    """[] bool: the root's state, feet and reference are finite and its timers finite and
+    non-negative (a planner fails a root that is not)."""
     timers = jnp.stack([root.timers.swing_time, root.timers.stance_time])
-    finite = jnp.all(jnp.isfinite(root.problem.state)) & jnp.all(jnp.isfinite(
+    return jnp.all(jnp.isfinite(root.problem.state)) & jnp.all(jnp.isfinite(
         root.problem.feet)) & jnp.all(jnp.isfinite(root.problem.reference)) & jnp.all(
         jnp.isfinite(timers)) & jnp.all(timers >= 0)
-    status = jnp.where(finite, Status.RUNNING, Status.FAILED).astype(jnp.int32)
+
+
+def _start(key: jax.Array, root: Root, config: PlannerConfig) -> _Search:
+    tree = init_tree(root.timers, config.capacity, config.depth)
+    status = jnp.where(valid_root(root), Status.RUNNING, Status.FAILED).astype(jnp.int32)
     return _Search(tree, key, jnp.zeros((), jnp.int32), status, jnp.zeros((), jnp.int32))
 
 

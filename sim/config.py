@@ -52,7 +52,8 @@ class SimConfig:
       timestep: physics step [s] (1 kHz).
       mpc_every: physics steps between MPC solves (4: 250 Hz).
       plan_every: physics steps between plans (80: 12.5 Hz).
-      gait: 'mcts' or 'trot'.
+      gait: 'mcts' (the tree search), 'policy' (the action-policy baseline, ``policy``) or
+        'trot'.
       trot_frequency, trot_duty: the periodic trot [Hz], [-].
       forward, lateral, yaw_rate: the velocity command [m/s], [rad/s].
       settle_time: time standing before the command starts [s].
@@ -63,6 +64,8 @@ class SimConfig:
       value_function: a value-function checkpoint (``mcts-gait train``'s ``OUT/best``) the
         planner mixes into its node costs (hybrid; with ``planner.rollouts: 0`` the VF alone);
         empty: the vanilla planner.
+      policy: an action-policy checkpoint (``mcts-gait train --model ap``'s ``OUT/best``), the
+        gait source of ``gait: policy``.
       push: lateral pushes.
     """
 
@@ -81,11 +84,15 @@ class SimConfig:
     plan_budget: float = 0.08
     realtime: bool = False
     value_function: str = ""
+    policy: str = ""
     push: PushConfig = PushConfig()
 
     def __post_init__(self):
-        if self.gait not in ("mcts", "trot"):
-            raise ValueError(f"sim.gait must be 'mcts' or 'trot', got {self.gait!r}")
+        if self.gait not in ("mcts", "policy", "trot"):
+            raise ValueError(f"sim.gait must be 'mcts', 'policy' or 'trot', got {self.gait!r}")
+        if self.gait == "policy" and not self.policy:
+            raise ValueError("sim.gait 'policy' needs an action-policy checkpoint: set "
+                             "sim.policy (--checkpoint)")
         if self.mpc_every < 1 or self.plan_every < 1:
             raise ValueError("sim.mpc_every and sim.plan_every must be at least 1")
         for name in ("timestep", "plan_budget", "trot_frequency"):
@@ -115,10 +122,10 @@ class RunConfig:
     terrain: TerrainConfig = TerrainConfig()
 
     def __post_init__(self):
-        if self.sim.gait != "mcts":
+        if self.sim.gait == "trot":
             return
         self.planner.check_mpc(self.mpc)
-        if self.planner.rollouts == 0 and not self.sim.value_function:
+        if self.sim.gait == "mcts" and self.planner.rollouts == 0 and not self.sim.value_function:
             raise ValueError("planner.rollouts = 0 means scoring nodes by a value function "
                              "alone, and the run has none: use planner.rollouts ≥ 1 or set "
                              "sim.value_function (--checkpoint)")

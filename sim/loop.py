@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mcts_jax import evaluators, search
+from mcts_jax import evaluators, policy, search
 from mpc_jax.mpc import MPCSetup
 from mpc_jax.reference import Command
 from sim import controller, robot, schedule
@@ -39,17 +39,15 @@ class Simulation:
                                                              config.sim.timestep)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.data = mujoco.MjData(self.model)
-        value_fn, self.evaluator_params = None, None
-        if config.sim.value_function:
-            from train.model import value_function
-            from train.train import CheckpointError, load
-            network, meta = load(config.sim.value_function)
-            if meta["depth_limit"] != config.planner.depth:
-                raise CheckpointError(
-                    f"{config.sim.value_function} was trained on trees of depth "
-                    f"{meta['depth_limit']}, the planner's depth is {config.planner.depth}")
-            value_fn, self.evaluator_params = value_function(network)
-        self.evaluator = evaluators.for_planner(config.planner, self.setup, value_fn)
+        value_fn, self.network_params, self.policy_fn = None, None, None
+        if config.sim.value_function and config.sim.gait == "mcts":
+            value_fn, self.network_params = _network(config.sim.value_function, "vf",
+                                                     config.planner.depth)
+        if config.sim.gait == "policy":
+            self.policy_fn, self.network_params = _network(config.sim.policy, "ap",
+                                                           config.planner.depth)
+        self.evaluator = evaluators.for_planner(config.planner, self.setup, value_fn) \
+            if config.sim.gait == "mcts" else None
         self.late_evaluator = evaluators.late_for_planner(config.planner, value_fn)
         self._jacobian = np.zeros((3, self.model.nv))
         self._limits = jnp.asarray(self.index.torque_limits)
@@ -165,7 +163,7 @@ class Simulation:
                 if walking and cfg.gait == "trot" and schedule.due(step, cfg.mpc_every):
                     gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty,
                                            self.setup.mpc.dt)
-                if walking and cfg.gait == "mcts" and schedule.due(step, cfg.plan_every):
+                if walking and cfg.gait != "trot" and schedule.due(step, cfg.plan_every):
                     key, sub = jax.random.split(key)
                     gait, plan_gait, failed, seconds, result = self._replan(
                         sub, state, measurement, command, plan_gait, now)
@@ -219,13 +217,16 @@ class Simulation:
                                            state.phase))
         key = self._committed(key)
         start = time.perf_counter()
-        if cfg.realtime:
-            result = search.plan_with_budget(key, root, self.evaluator_params, config=planner,
+        if self.policy_fn is not None:
+            result = policy.plan(key, root, self.network_params, config=planner,
+                                 setup=self.setup, policy_fn=self.policy_fn)
+        elif cfg.realtime:
+            result = search.plan_with_budget(key, root, self.network_params, config=planner,
                                              setup=self.setup, evaluator=self.evaluator,
                                              late_evaluator=self.late_evaluator,
                                              budget=cfg.plan_budget)
         else:
-            result = search.plan(key, root, self.evaluator_params, config=planner,
+            result = search.plan(key, root, self.network_params, config=planner,
                                  setup=self.setup, evaluator=self.evaluator)
         result = jax.block_until_ready(result)
         seconds = time.perf_counter() - start
@@ -252,19 +253,31 @@ class Simulation:
         for with_mpc in (True, False):
             jax.block_until_ready(self._control(state, timing, jnp.asarray(0, jnp.int32),
                                                 measurement, gait, command, with_mpc=with_mpc))
-        if self.config.sim.gait == "mcts":
+        if self.config.sim.gait != "trot":
             key = self._committed(jax.random.key(0))
             self._replan(key, state, measurement, command, None, 0.0)
-            if self.config.sim.realtime:
+            if self.config.sim.realtime and self.config.sim.gait == "mcts":
                 root = self._committed(search.Root(self._problem(state, measurement, command),
                                                    state.phase))
                 for share in (0.0, 1.0):         # both evaluators of a hybrid search compile
-                    search.plan_with_budget(key, root, self.evaluator_params,
+                    search.plan_with_budget(key, root, self.network_params,
                                             config=self.config.planner, setup=self.setup,
                                             evaluator=self.evaluator,
                                             late_evaluator=self.late_evaluator, budget=1e3,
                                             late_after=share)
         return time.perf_counter() - start
+
+
+def _network(path: str, kind: str, depth: int):
+    """(function, params) of the network checkpoint at ``path`` for the planner; CheckpointError
+    unless it holds a network of ``kind`` ('vf' or 'ap') trained on trees of ``depth``."""
+    from train.model import network_function
+    from train.train import CheckpointError, load
+    network, meta = load(path, kind)
+    if meta["depth_limit"] != depth:
+        raise CheckpointError(f"{path} was trained on trees of depth {meta['depth_limit']}, "
+                              f"the planner's depth is {depth}")
+    return network_function(network)
 
 
 def run(config: RunConfig, log_dir: str, seed: int = 0,

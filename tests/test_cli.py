@@ -13,7 +13,7 @@ import zipfile
 import pytest
 
 import mcts_gait
-from mcts_gait import bench_planner, bench_qp, cli
+from mcts_gait import VALUE_FUNCTION, bench_planner, bench_qp, cli
 from sim import loop
 from sim.config import load_run_config
 
@@ -43,13 +43,18 @@ def _plain_file(tmp_path):
 
 
 BAD_INPUTS = [
-    # (arguments, a fragment of the one-line message); {file}/{binary} are made per test
+    # (arguments, a fragment of the one-line message); {file}/{binary} are made per test,
+    # {vf} is the shipped VF
     (["run", "--duration", "0"], "must be longer than sim.settle_time"),
     (["run", "--duration", "-3"], "must be longer than sim.settle_time"),
     (["run", "--duration", "0.5"], "must be longer than sim.settle_time"),
     (["run", "--set", "planner.rollouts=0"], "planner.rollouts = 0 means scoring nodes by a "
                                              "value function"),
     (["run", "--set", "planner.tree_dt=0"], "tree_dt must be positive"),
+    (["run", "--planner", "ap"], "--planner ap needs --checkpoint"),
+    (["run", "--set", "sim.gait=policy"], "needs an action-policy checkpoint"),
+    (["run", "--planner", "ap", "--checkpoint", "{vf}"],
+     "holds a value function, not an action policy"),
     (["run", "--set", "sim.timestep=-0.001"], "sim.timestep must be positive"),
     (["run", "--set", "mpc.horizon=10"], "the planner's horizon (0.64 s) must equal the MPC's"),
     (["run", "--set", "mpc.dt=0.03"], "must be a multiple of the MPC step"),
@@ -79,7 +84,7 @@ def test_bad_input_is_one_line_and_exit_code_2_before_compiling(argv, message, t
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.chdir(tmp_path)
     values = {"file": _plain_file(tmp_path), "binary": _binary_file(tmp_path),
-              "cwd": str(tmp_path)}
+              "cwd": str(tmp_path), "vf": VALUE_FUNCTION}
     argv = [a.format(**values) for a in argv]
     assert cli.main(argv) == 2
     captured = capsys.readouterr()

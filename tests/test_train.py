@@ -1,6 +1,7 @@
-"""Value-function training: it fits, checkpoints restore exactly, an interrupted run resumes to
-the same weights, and damaged or foreign checkpoints fail with a clear error. The dataset is
-synthetic (the dataset writer with a known target), so no MJX run is needed."""
+"""Training the value function and the action policy: they fit, checkpoints restore exactly, an
+interrupted run resumes to the same weights, and damaged or foreign checkpoints fail with a clear
+error. The dataset is synthetic (the dataset writer with known targets and plans), so no MJX run
+is needed."""
 
 import os
 
@@ -14,8 +15,15 @@ from train.train import CheckpointError, TrainConfig, build, fit, load, restore
 DEPTH = 4
 
 
+def _plan(root):
+    """The synthetic planner's plan: contact 15 (all feet down) or 6 (FR + RL down) at even
+    depths, by the sign of the first root feature, and 9 (FL + RR down) at odd ones."""
+    return np.where(np.arange(DEPTH) % 2 == 0, 15 if root[0] > 0 else 6, 9)
+
+
 def _synthetic(folder, trees=60, seed=0):
-    """Trees whose node targets are a smooth function of the node's features."""
+    """Trees whose node targets are a smooth function of the node's features, and whose plans
+    a function of the root (``_plan``)."""
     rng = np.random.default_rng(seed)
     writer = dataset.DatasetWriter(str(folder), config=TrainConfig(), seed=seed, robots=4,
                                    depth_limit=DEPTH, parameter_names=["a"])
@@ -34,7 +42,7 @@ def _synthetic(folder, trees=60, seed=0):
             parts["visits"].append(rng.integers(1, 5, size=nodes).astype(np.int32))
             parts["depth"].append(depth.astype(np.int8))
             offset.append(offset[-1] + nodes)
-            for name, value in (("root_features", root[None]), ("plan", np.zeros((1, DEPTH))),
+            for name, value in (("root_features", root[None]), ("plan", _plan(root)[None]),
                                 ("status", [0]), ("expansions", [4]), ("robot", [t % 4]),
                                 ("episode", [shard * 1000 + t]), ("time", [0.1 * t]),
                                 ("params", [[0.0]])):
@@ -91,6 +99,28 @@ def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path):
     assert resumed["val_mse"] == whole["val_mse"]
 
 
+def test_the_action_policy_learns_the_planners_next_contact(tmp_path):
+    data = _synthetic(tmp_path / "data", trees=300)
+    config = dataclasses_replace(SMALL, model="ap", epochs=30, validation_fraction=0.2)
+    last = fit(config, data, str(tmp_path / "ap"))
+    assert last["val_accuracy"] > 0.95 and last["val_top3"] == 1.0, last
+    assert set(last["val_accuracy_per_depth"]) == set(range(DEPTH))
+    model, meta = load(str(tmp_path / "ap" / "best"), "ap")
+    assert meta["architecture"]["model"] == "ap"
+    # The policy's choice for a fresh root, queried along its own plan, is the planner's.
+    from mcts_jax import value
+    root = np.array([1.5] + [0.0] * 29, np.float32)
+    plan = _plan(root)
+    for depth in range(DEPTH):
+        sequence = np.where(np.arange(DEPTH) < depth, plan, -1)
+        logits = model(value.node_features(jnp.asarray(root), jnp.asarray(sequence))[None])
+        assert int(jnp.argmax(logits[0])) == plan[depth]
+    with open(tmp_path / "ap" / "metrics.csv") as f:
+        assert "val_accuracy" in f.readline()
+    with pytest.raises(CheckpointError, match="holds an action policy, not a value function"):
+        load(str(tmp_path / "ap" / "best"), "vf")
+
+
 def test_damaged_or_foreign_checkpoints_are_refused(tmp_path):
     data = _synthetic(tmp_path / "data")
     fit(dataclasses_replace(SMALL, epochs=1), data, str(tmp_path / "vf"))
@@ -123,5 +153,6 @@ def test_the_shipped_value_function_loads_and_fits_the_planner():
     assert meta["depth_limit"] == depth
     assert meta["architecture"] == {"features": value.feature_size(depth), "hidden": 512,
                                     "layers": 3, "dropout": 0.1}
+    load(VALUE_FUNCTION, "vf")                 # a checkpoint without a model kind is a VF
     features = jnp.zeros((3, value.feature_size(depth)))
     assert np.isfinite(np.asarray(model(features))).all()

@@ -47,6 +47,7 @@ import jax
 import numpy as np
 
 from mcts_jax import value
+from mcts_jax.search import Status
 from mcts_jax.value import ROOT_FEATURES
 
 SCHEMA_VERSION = 1
@@ -308,19 +309,46 @@ class TreeDataset:
                    "depth": arrays["depth"][keep].astype(np.int32),
                    "episode": arrays["episode"][tree]}
 
+    def plan_arrays(self, select: NodeFilter = NodeFilter(),
+                    rng: np.random.Generator | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Per shard: the action-policy examples of the selected trees (only ``split`` and
+        ``validation_fraction`` of ``select`` apply; failed searches are skipped). Each tree
+        gives H: for d = 0 … H − 1 the plan's prefix c_1 … c_d as ``sequence`` [n, H] (−1
+        beyond d), its next contact c_{d+1} as ``label`` (index into ``contact.CONTACTS``),
+        ``depth`` d, ``root`` [n, 30] and ``episode``."""
+        horizon = self.depth_limit
+        steps = np.arange(horizon)
+        for arrays in self.shards(rng):
+            keep = arrays["status"] != Status.FAILED
+            if select.split != "all":
+                held_out = validation_episode(arrays["episode"], select.validation_fraction)
+                keep &= held_out if select.split == "val" else ~held_out
+            plans = arrays["plan"][keep].astype(np.int32)
+            tree = np.repeat(np.arange(len(plans)), horizon)
+            depth = np.tile(steps, len(plans)).astype(np.int32)
+            yield {"root": arrays["root_features"][keep][tree],
+                   "sequence": np.where(steps[None] < depth[:, None], plans[tree], -1),
+                   "label": plans[tree, depth], "depth": depth,
+                   "episode": arrays["episode"][keep][tree]}
+
     def batches(self, batch_size: int, select: NodeFilter = NodeFilter(), *,
-                shuffle: bool = True, seed: int = 0,
+                examples: str = "value", shuffle: bool = True, seed: int = 0,
                 buffer: int = 1 << 18) -> Iterator[dict[str, np.ndarray]]:
-        """Fixed-size batches of nodes: ``features`` [b, 30 + 4H], ``target`` [b], ``depth`` [b]
-        and ``weight`` [b] (1, or 0 for the padding of the last batch). With ``shuffle``, shards
-        are visited in a seeded random order and nodes shuffled within a buffer of ``buffer``."""
+        """Fixed-size batches of examples: ``features`` [b, 30 + 4H], ``depth`` [b], ``weight``
+        [b] (1, or 0 for the padding of the last batch), and ``target`` [b] (``examples=
+        'value'``: the nodes of :meth:`node_arrays`) or ``label`` [b] (``'policy'``: the plan
+        prefixes of :meth:`plan_arrays`). With ``shuffle``, shards are visited in a seeded
+        random order and examples shuffled within a buffer of ``buffer``."""
+        if examples not in ("value", "policy"):
+            raise ValueError(f"examples must be 'value' or 'policy', got {examples!r}")
+        source = self.node_arrays if examples == "value" else self.plan_arrays
         rng = np.random.default_rng(seed)
         pending: list[dict[str, np.ndarray]] = []
         size = 0
 
         def emit(parts, final):
             merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            n = len(merged["target"])
+            n = len(merged["depth"])
             order = rng.permutation(n) if shuffle else np.arange(n)
             whole = n - n % batch_size
             for start in range(0, whole, batch_size):
@@ -331,14 +359,14 @@ class TreeDataset:
                 rest = rest[:0]
             return {k: v[rest] for k, v in merged.items()}
 
-        for arrays in self.node_arrays(select, rng if shuffle else None):
-            if not len(arrays["target"]):
+        for arrays in source(select, rng if shuffle else None):
+            if not len(arrays["depth"]):
                 continue
             pending.append(arrays)
-            size += len(arrays["target"])
+            size += len(arrays["depth"])
             if size >= buffer:
                 rest = yield from emit(pending, final=False)
-                pending, size = [rest], len(rest["target"])
+                pending, size = [rest], len(rest["depth"])
         if size:
             yield from emit(pending, final=True)
 
@@ -353,6 +381,6 @@ def _batch(arrays, index, batch_size):
     padded = np.concatenate([index, np.repeat(index[:1], batch_size - count)])
     weight = np.zeros(batch_size, np.float32)
     weight[:count] = 1.0
+    batch = {key: arrays[key][padded] for key in ("target", "label", "depth") if key in arrays}
     return {"features": features(arrays["root"][padded], arrays["sequence"][padded]),
-            "target": arrays["target"][padded], "depth": arrays["depth"][padded],
-            "weight": weight}
+            **batch, "weight": weight}

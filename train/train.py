@@ -1,14 +1,19 @@
-"""Training the value function on a tree dataset (Flax NNX + Optax, checkpoints with Orbax).
+"""Training the networks on a tree dataset (Flax NNX + Optax, checkpoints with Orbax).
 
-``fit(config, data, out)`` trains :class:`train.model.ValueNetwork` to predict P̄_n from a node's
-features (30 + 4H values, ``value.node_features``) with a weighted mean-squared error on
-standardised targets; inputs and targets are standardised with statistics of the training split,
-stored in the network (``input_mean`` …) and so in every checkpoint. Optax: gradient clipping,
-AdamW, linear warm-up then cosine decay. After every epoch: validation on held-out *episodes*
-(MSE, R², RMSE per depth), a row of ``metrics.csv``, the loss-curve PNG, and Orbax checkpoints in
-``out/latest`` (to resume) and ``out/best`` (lowest validation MSE). The data order and dropout
-of epoch e are seeded by (seed, e), so a run resumed from ``latest`` ends with the same weights as
-an uninterrupted one.
+``fit(config, data, out)`` trains, by ``config.model``,
+
+- 'vf': :class:`train.model.ValueNetwork` to predict P̄_n from a node's features (30 + 4H
+  values, ``value.node_features``) with a weighted mean-squared error on standardised targets;
+- 'ap': :class:`train.model.PolicyNetwork` to predict the planner's next contact from the
+  features of every prefix of its plan (``TreeDataset.plan_arrays``) with a cross-entropy;
+
+inputs (and VF targets) are standardised with statistics of the training split, stored in the
+network (``input_mean`` …) and so in every checkpoint. Optax: gradient clipping, AdamW, linear
+warm-up then cosine decay. After every epoch: validation on held-out *episodes* (VF: MSE, R²,
+RMSE per depth; AP: cross-entropy, accuracy, top-3, accuracy per depth), a row of
+``metrics.csv``, the loss-curve PNG, and Orbax checkpoints in ``out/latest`` (to resume) and
+``out/best`` (lowest validation loss). The data order and dropout of epoch e are seeded by
+(seed, e), so a run resumed from ``latest`` ends with the same weights as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -27,9 +32,9 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from train.dataset import NodeFilter, TreeDataset
-from train.model import ValueNetwork
+from train.model import NETWORKS, PolicyNetwork, ValueNetwork
 
-CHECKPOINT_FORMAT = "mcts-gait value function"
+CHECKPOINT_FORMAT = "mcts-gait value function"     # (the AP's too: the model is in its meta)
 
 
 class CheckpointError(ValueError):
@@ -39,6 +44,7 @@ class CheckpointError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Attributes:
+      model: 'vf' (value function) or 'ap' (action policy).
       hidden, layers, dropout: the MLP (paper: 3 × 512, batch norm, dropout, ReLU).
       batch_size: nodes per step.
       epochs: passes over the training split.
@@ -51,6 +57,7 @@ class TrainConfig:
       seed: data order, dropout and initialisation.
     """
 
+    model: str = "vf"
     hidden: int = 512
     layers: int = 3
     dropout: float = 0.1
@@ -65,6 +72,8 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if self.model not in NETWORKS:
+            raise ValueError(f"train.model must be one of {sorted(NETWORKS)}, got {self.model!r}")
         for name in ("hidden", "layers", "batch_size", "epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be at least 1")
@@ -72,8 +81,13 @@ class TrainConfig:
             raise ValueError("train.dropout must lie in [0, 1)")
 
     def architecture(self, features: int) -> dict:
-        return {"features": features, "hidden": self.hidden, "layers": self.layers,
-                "dropout": self.dropout}
+        return {"model": self.model, "features": features, "hidden": self.hidden,
+                "layers": self.layers, "dropout": self.dropout}
+
+    @property
+    def examples(self) -> str:
+        """What the dataset reader yields for this model (``TreeDataset.batches``)."""
+        return "value" if self.model == "vf" else "policy"
 
 
 def _filters(config: TrainConfig) -> tuple[NodeFilter, NodeFilter]:
@@ -81,19 +95,21 @@ def _filters(config: TrainConfig) -> tuple[NodeFilter, NodeFilter]:
     return NodeFilter(split="train", **common), NodeFilter(split="val", **common)
 
 
-def statistics(data: TreeDataset, select: NodeFilter) -> dict[str, np.ndarray]:
-    """Mean and standard deviation of the features and the target over the selected nodes (one
-    streaming pass); a constant feature gets scale 1."""
+def statistics(data: TreeDataset, select: NodeFilter,
+               examples: str = "value") -> dict[str, np.ndarray]:
+    """Mean and standard deviation of the features (and the VF target) over the selected
+    examples (one streaming pass); a constant feature gets scale 1."""
     count, total, squares, t_sum, t_squares = 0, 0.0, 0.0, 0.0, 0.0
-    for batch in data.batches(4096, select, shuffle=False):
+    for batch in data.batches(4096, select, examples=examples, shuffle=False):
         w = batch["weight"][:, None]
         total = total + (batch["features"] * w).sum(0)
         squares = squares + (batch["features"] ** 2 * w).sum(0)
-        t_sum += float((batch["target"] * batch["weight"]).sum())
-        t_squares += float((batch["target"] ** 2 * batch["weight"]).sum())
+        if examples == "value":
+            t_sum += float((batch["target"] * batch["weight"]).sum())
+            t_squares += float((batch["target"] ** 2 * batch["weight"]).sum())
         count += int(batch["weight"].sum())
     if count < 2:
-        raise ValueError(f"the training split has {count} nodes: generate more trees")
+        raise ValueError(f"the training split has {count} examples: generate more trees")
     mean = total / count
     scale = np.sqrt(np.maximum(squares / count - mean**2, 0.0))
     t_mean = t_sum / count
@@ -104,12 +120,13 @@ def statistics(data: TreeDataset, select: NodeFilter) -> dict[str, np.ndarray]:
             "nodes": count}
 
 
-def build(config: TrainConfig, features: int) -> ValueNetwork:
-    return ValueNetwork(features, hidden=config.hidden, layers=config.layers,
-                        dropout=config.dropout, rngs=nnx.Rngs(config.seed))
+def build(config: TrainConfig, features: int) -> ValueNetwork | PolicyNetwork:
+    return NETWORKS[config.model](features, hidden=config.hidden, layers=config.layers,
+                                  dropout=config.dropout, rngs=nnx.Rngs(config.seed))
 
 
-def _optimizer(model: ValueNetwork, config: TrainConfig, steps: int) -> nnx.Optimizer:
+def _optimizer(model: ValueNetwork | PolicyNetwork, config: TrainConfig,
+               steps: int) -> nnx.Optimizer:
     schedule = optax.warmup_cosine_decay_schedule(
         0.0, config.learning_rate, min(config.warmup_steps, max(steps // 2, 1)),
         max(steps, 2), end_value=config.learning_rate * 0.01)
@@ -118,46 +135,77 @@ def _optimizer(model: ValueNetwork, config: TrainConfig, steps: int) -> nnx.Opti
     return nnx.Optimizer(model, transform, wrt=nnx.Param)
 
 
-def _normalised_error(model, batch):
-    scale = model.output_scale[...]
-    error = (model(batch["features"]) - batch["target"]) / scale
-    return jnp.sum(batch["weight"] * error**2) / jnp.maximum(jnp.sum(batch["weight"]), 1.0)
+def _loss(model, batch):
+    """VF: the mean squared error of standardised targets; AP: the cross-entropy of the
+    planner's next contact (both weighted by ``batch['weight']``)."""
+    if isinstance(model, PolicyNetwork):
+        per_example = optax.softmax_cross_entropy_with_integer_labels(model(batch["features"]),
+                                                                      batch["label"])
+    else:
+        per_example = ((model(batch["features"]) - batch["target"]) / model.output_scale[...])**2
+    return jnp.sum(batch["weight"] * per_example) / jnp.maximum(jnp.sum(batch["weight"]), 1.0)
 
 
 @nnx.jit
-def _train_step(model: ValueNetwork, optimizer: nnx.Optimizer, batch) -> jax.Array:
-    loss, grads = nnx.value_and_grad(_normalised_error)(model, batch)
+def _train_step(model: ValueNetwork | PolicyNetwork, optimizer: nnx.Optimizer,
+                batch) -> jax.Array:
+    loss, grads = nnx.value_and_grad(_loss)(model, batch)
     optimizer.update(model, grads)
     return loss
 
 
 @nnx.jit
-def _predict(model: ValueNetwork, features: jax.Array) -> jax.Array:
+def _predict(model: ValueNetwork | PolicyNetwork, features: jax.Array) -> jax.Array:
     return model(features)
 
 
-def evaluate(model: ValueNetwork, data: TreeDataset, select: NodeFilter,
+def evaluate(model: ValueNetwork | PolicyNetwork, data: TreeDataset, select: NodeFilter,
              batch_size: int = 4096) -> dict:
-    """Validation figures: MSE and RMSE [cost units], R², RMSE per depth, node count."""
+    """Validation figures, with ``loss`` the one the best checkpoint is chosen by. VF: MSE
+    (= loss) and RMSE [cost units], R², RMSE per depth, node count. AP: cross-entropy (= loss),
+    accuracy and top-3 accuracy of the next contact, accuracy per depth (depth 0: the first
+    contact, the one the control loop applies), example count."""
+    policy = isinstance(model, PolicyNetwork)
     model.eval()
-    errors, targets, depths = [], [], []
-    for batch in data.batches(batch_size, select, shuffle=False):
+    outputs, wanted, depths = [], [], []
+    for batch in data.batches(batch_size, select, examples="policy" if policy else "value",
+                              shuffle=False):
         keep = batch["weight"] > 0
-        prediction = np.asarray(_predict(model, jnp.asarray(batch["features"])))
-        errors.append((prediction - batch["target"])[keep])
-        targets.append(batch["target"][keep])
+        outputs.append(np.asarray(_predict(model, jnp.asarray(batch["features"])))[keep])
+        wanted.append(batch["label" if policy else "target"][keep])
         depths.append(batch["depth"][keep])
     model.train()
-    if not errors:
-        return {"nodes": 0, "mse": float("nan"), "rmse": float("nan"), "r2": float("nan"),
-                "rmse_per_depth": {}}
-    error, target, depth = map(np.concatenate, (errors, targets, depths))
+    if not outputs:
+        return {"nodes": 0, "loss": float("nan"), "mse": float("nan"), "rmse": float("nan"),
+                "r2": float("nan"), "rmse_per_depth": {}, "accuracy": float("nan"),
+                "top3": float("nan"), "accuracy_per_depth": {}}
+    output, wanted, depth = map(np.concatenate, (outputs, wanted, depths))
+    if policy:
+        logits = output - output.max(axis=1, keepdims=True)
+        log_p = logits - np.log(np.exp(logits).sum(axis=1, keepdims=True))
+        cross_entropy = float(-np.mean(log_p[np.arange(len(wanted)), wanted]))
+        ranked = np.argsort(-output, axis=1)
+        hit = ranked[:, 0] == wanted
+        return {"nodes": int(len(wanted)), "loss": cross_entropy, "accuracy": float(hit.mean()),
+                "top3": float(np.mean(np.any(ranked[:, :3] == wanted[:, None], axis=1))),
+                "accuracy_per_depth": {int(d): float(hit[depth == d].mean())
+                                       for d in np.unique(depth)}}
+    error = output - wanted
     mse = float(np.mean(error**2))
-    variance = float(np.var(target))
-    return {"nodes": int(len(error)), "mse": mse, "rmse": float(np.sqrt(mse)),
+    variance = float(np.var(wanted))
+    return {"nodes": int(len(error)), "loss": mse, "mse": mse, "rmse": float(np.sqrt(mse)),
             "r2": 1.0 - mse / variance if variance > 0 else float("nan"),
             "rmse_per_depth": {int(d): float(np.sqrt(np.mean(error[depth == d] ** 2)))
                                for d in np.unique(depth)}}
+
+
+def _row(epoch: int, train_loss: float, validation: dict, policy: bool) -> dict:
+    """One row of ``metrics.csv`` (and of the checkpoint's history)."""
+    row = {"epoch": epoch, "train_loss": train_loss, "val_loss": validation["loss"],
+           "val_nodes": validation["nodes"]}
+    names = (("accuracy", "top3", "accuracy_per_depth") if policy
+             else ("mse", "rmse", "r2", "rmse_per_depth"))
+    return {**row, **{f"val_{name}": validation.get(name, float("nan")) for name in names}}
 
 
 def _manager(folder: str) -> ocp.CheckpointManager:
@@ -200,13 +248,20 @@ def _read_meta(folder: str) -> tuple[ocp.CheckpointManager, int, dict]:
     return manager, step, meta
 
 
-def restore(folder: str, model: ValueNetwork, optimizer: nnx.Optimizer | None = None) -> dict:
+def _kind(architecture: dict) -> str:
+    return architecture.get("model", "vf")         # checkpoints before the AP: value functions
+
+
+def restore(folder: str, model: ValueNetwork | PolicyNetwork,
+            optimizer: nnx.Optimizer | None = None) -> dict:
     """Loads a checkpoint into ``model`` (and ``optimizer``); returns its metadata. Raises
     CheckpointError if it is missing, damaged, or of another architecture than ``model``."""
     manager, step, meta = _read_meta(folder)
-    expected = {"features": model.input_mean[...].shape[0], "hidden": model.output.in_features,
+    expected = {"model": "ap" if isinstance(model, PolicyNetwork) else "vf",
+                "features": model.input_mean[...].shape[0], "hidden": model.output.in_features,
                 "layers": len(model.hidden)}
     found = {k: meta["architecture"].get(k) for k in expected}
+    found["model"] = _kind(meta["architecture"])
     if found != expected:
         raise CheckpointError(f"{folder} holds a network of architecture {found}, not "
                               f"{expected}")
@@ -229,12 +284,17 @@ def restore(folder: str, model: ValueNetwork, optimizer: nnx.Optimizer | None = 
     return meta
 
 
-def load(folder: str) -> tuple[ValueNetwork, dict]:
-    """The network of a checkpoint (in evaluation mode) and its metadata."""
+def load(folder: str, model: str | None = None) -> tuple[ValueNetwork | PolicyNetwork, dict]:
+    """The network of a checkpoint (in evaluation mode) and its metadata; with ``model``
+    ('vf' or 'ap') CheckpointError unless the checkpoint holds that kind of network."""
     _, _, meta = _read_meta(folder)
     arch = meta["architecture"]
-    model = ValueNetwork(arch["features"], hidden=arch["hidden"], layers=arch["layers"],
-                         dropout=arch["dropout"], rngs=nnx.Rngs(0))
+    kind = _kind(arch)
+    if model is not None and kind != model:
+        names = {"vf": "a value function", "ap": "an action policy"}
+        raise CheckpointError(f"{folder} holds {names.get(kind, kind)}, not {names[model]}")
+    model = NETWORKS[kind](arch["features"], hidden=arch["hidden"], layers=arch["layers"],
+                           dropout=arch["dropout"], rngs=nnx.Rngs(0))
     restore(folder, model)
     model.eval()
     return model, meta
@@ -246,18 +306,20 @@ def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = Fals
     """Trains (or, with ``resume``, continues from ``out/latest``); returns the last epoch's
     metrics row. ``stop_after_epochs`` ends this call early (for tests)."""
     train_filter, val_filter = _filters(config)
-    stats = statistics(data, train_filter)
+    stats = statistics(data, train_filter, config.examples)
     steps_per_epoch = max(1, -(-stats["nodes"] // config.batch_size))
     model = build(config, data.feature_size)
-    for name in ("input_mean", "input_scale", "output_mean", "output_scale"):
+    policy = config.model == "ap"
+    for name in ("input_mean", "input_scale") + (() if policy else ("output_mean",
+                                                                      "output_scale")):
         getattr(model, name)[...] = jnp.asarray(stats[name])
     optimizer = _optimizer(model, config, steps_per_epoch * config.epochs)
     os.makedirs(out, exist_ok=True)
     latest, best = os.path.join(out, "latest"), os.path.join(out, "best")
-    first_epoch, best_mse, rows = 0, float("inf"), []
+    first_epoch, best_loss, rows = 0, float("inf"), []
     if resume and os.path.isdir(latest):
         meta = restore(latest, model, optimizer)
-        first_epoch, best_mse, rows = meta["epoch"] + 1, meta["best_val_mse"], meta["history"]
+        first_epoch, best_loss, rows = meta["epoch"] + 1, meta["best_val_loss"], meta["history"]
     meta_base = {"architecture": config.architecture(data.feature_size),
                  "config": dataclasses.asdict(config), "depth_limit": data.depth_limit,
                  "dataset": {"folders": [os.path.abspath(f) for f in data.folders],
@@ -270,21 +332,18 @@ def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = Fals
         nnx.reseed(model, default=config.seed * 100_003 + epoch)
         model.train()
         losses = []
-        for batch in data.batches(config.batch_size, train_filter, shuffle=True,
-                                  seed=config.seed * 100_003 + epoch):
+        for batch in data.batches(config.batch_size, train_filter, examples=config.examples,
+                                  shuffle=True, seed=config.seed * 100_003 + epoch):
             losses.append(float(_train_step(model, optimizer,
                                             {k: jnp.asarray(v) for k, v in batch.items()
                                              if k != "depth"})))
         validation = evaluate(model, data, val_filter)
-        row = {"epoch": epoch, "train_loss": float(np.mean(losses)),
-               "val_mse": validation["mse"], "val_rmse": validation["rmse"],
-               "val_r2": validation["r2"], "val_nodes": validation["nodes"],
-               "val_rmse_per_depth": validation["rmse_per_depth"]}
+        row = _row(epoch, float(np.mean(losses)), validation, policy)
         rows.append(row)
-        improved = validation["mse"] < best_mse or not np.isfinite(best_mse)
-        best_mse = min(best_mse, validation["mse"]) if np.isfinite(validation["mse"]) \
-            else best_mse
-        meta = {**meta_base, "epoch": epoch, "best_val_mse": best_mse, "history": rows}
+        improved = validation["loss"] < best_loss or not np.isfinite(best_loss)
+        best_loss = min(best_loss, validation["loss"]) if np.isfinite(validation["loss"]) \
+            else best_loss
+        meta = {**meta_base, "epoch": epoch, "best_val_loss": best_loss, "history": rows}
         if improved:
             save(best, epoch, model, None, meta)
         save(latest, epoch, model, optimizer, meta)
@@ -297,20 +356,23 @@ def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = Fals
 
 def write_metrics(rows: list[dict], out: str) -> None:
     """``metrics.csv`` and ``loss.png`` of the epochs so far."""
-    columns = ["epoch", "train_loss", "val_mse", "val_rmse", "val_r2", "val_nodes"]
+    columns = list(rows[0])
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(columns + ["val_rmse_per_depth"])
+        writer.writerow(columns)
         for row in rows:
-            writer.writerow([row[c] for c in columns] + [json.dumps(row["val_rmse_per_depth"])])
+            writer.writerow([json.dumps(row[c]) if isinstance(row[c], dict) else row[c]
+                             for c in columns])
+    policy = "val_accuracy" in rows[0]
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     figure, axis = plt.subplots(figsize=(5, 3.2))
     epochs = [r["epoch"] for r in rows]
-    axis.plot(epochs, [r["train_loss"] for r in rows], label="train (standardised MSE)")
-    scale = [r["val_mse"] for r in rows]
-    axis.plot(epochs, scale, label="validation MSE [cost²]")
+    axis.plot(epochs, [r["train_loss"] for r in rows],
+              label="train (cross-entropy)" if policy else "train (standardised MSE)")
+    axis.plot(epochs, [r["val_loss"] for r in rows],
+              label="validation cross-entropy" if policy else "validation MSE [cost²]")
     axis.set_yscale("log")
     axis.set_xlabel("epoch")
     axis.legend()
