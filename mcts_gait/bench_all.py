@@ -55,7 +55,7 @@ def main(args) -> None:
     print("== planner ==", flush=True)
     planner = bench_planner.run(repeats=args.planner_repeats, budget=args.budget, setup=setup,
                                 which=tuple(args.cases), parallel=tuple(args.parallel),
-                                with_optimality=True)
+                                with_optimality=True, policy_checkpoint=args.policy)
     _write(args.out, "planner", planner)
     summary["planner"] = [{k: row[k] for k in ("case", "root", "plan_ms_median", "plan_ms_p95",
                                                "expansions_median", "converged_fraction",

@@ -1,11 +1,14 @@
 """``mcts-gait bench planner``: plan times of the MCTS gait planner (compile excluded).
 
-Three configurations, as in the paper: (a) vanilla, tree dt 0.08 s, M = 120, horizon 0.64 s;
-(b) M = 5; (c) hybrid, M = 5 + a 3 × 512 MLP value function (random weights: timing only); each
-from a robot trotting at 0.3 m/s and from one just pushed sideways (+0.6 m/s, the velocity a
-150 N, 100 ms push gives the robot). Per case: median and p95 plan time, expansions, nodes and QPs
-per plan, compile time, and where the time goes (the rollouts' batched QP solves, the value
-function, the rest of the search), then the same search under the control loop's 80 ms budget.
+The planners of the paper: (a) vanilla, tree dt 0.08 s, M = 120, horizon 0.64 s; (b) M = 5;
+(c) hybrid, M = 5 + the trained value function (the shipped one, or ``--checkpoint``); (d) the
+value function alone; (e) the action policy (with ``--policy CHECKPOINT``); each from a robot
+trotting at 0.3 m/s and from one just pushed sideways (+0.6 m/s, the velocity a 150 N, 100 ms
+push gives the robot). Per case: median and p95 plan time, expansions, nodes and QPs per plan,
+compile time, and where the time goes (the rollouts' batched QP solves, the value function — its
+latency per expansion of 16 nodes and per node —, the rest of the search), then the same search
+under the control loop's 80 ms budget (hybrid: the value function alone in the budget's second
+half) with the fraction of nodes scored by rollouts there (the paper: 39 % at M = 5).
 """
 
 from __future__ import annotations
@@ -17,24 +20,26 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
+from mcts_gait import VALUE_FUNCTION
 from mcts_gait.bench_qp import median_time, walking_root
-from mcts_jax import contact, evaluators, exhaustive, search, simulate, value
+from mcts_jax import contact, evaluators, exhaustive, policy, search, simulate, value
 from mpc_jax.mpc import MPCSetup
-from train.model import ValueNetwork, network_function
+from train.train import load_for_planner
 
 PUSH_VELOCITY = 0.6
 
 
 def cases(config: search.PlannerConfig, parallel: tuple[int, ...] = (1,)):
-    """(name, planner config, use the value network) of the benchmarked planners: vanilla
-    (one case per number K of parallel expansions), M = 5 and hybrid."""
+    """(name, planner config, network: None, 'vf' or 'ap') of the benchmarked planners: vanilla
+    (one case per number K of parallel expansions), M = 5, hybrid, VF alone, AP."""
     vanilla = [(f"a vanilla M=120{f' K={k}' if k > 1 else ''}", dataclasses.replace(
         config, rollouts=120, parallel_expansions=k,
-        capacity=max(config.capacity, 1 + 16 * k)), False) for k in parallel]
-    return vanilla + [("b M=5", dataclasses.replace(config, rollouts=5), False),
-                      ("c hybrid M=5 + MLP", dataclasses.replace(config, rollouts=5), True)]
+        capacity=max(config.capacity, 1 + 16 * k)), None) for k in parallel]
+    return vanilla + [("b M=5", dataclasses.replace(config, rollouts=5), None),
+                      ("c hybrid M=5 + VF", dataclasses.replace(config, rollouts=5), "vf"),
+                      ("d VF only", dataclasses.replace(config, rollouts=0), "vf"),
+                      ("e AP", config, "ap")]
 
 
 def optimality(setup: MPCSetup, parallel: tuple[int, ...], count: int = 20) -> list[dict]:
@@ -80,12 +85,40 @@ def _value_seconds(value_fn, params, features: int, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MPCSetup,
-             root: search.Root, repeats: int, budget: float) -> dict:
-    value_fn = params = None
-    if use_value:
-        network = ValueNetwork(value.feature_size(config.depth), rngs=nnx.Rngs(0))
-        value_fn, params = network_function(network)
+def _policy_case(name: str, config: search.PlannerConfig, setup: MPCSetup, root: search.Root,
+                 repeats: int, network) -> dict:
+    policy_fn, params = network
+    start = time.perf_counter()
+    jax.block_until_ready(policy.plan(jax.random.key(0), root, params, config=config,
+                                      setup=setup, policy_fn=policy_fn))
+    compile_time = time.perf_counter() - start
+    times = []
+    for i in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(policy.plan(jax.random.key(i + 1), root, params, config=config,
+                                          setup=setup, policy_fn=policy_fn))
+        times.append(time.perf_counter() - start)
+    median = 1e3 * float(np.median(times))
+    return {"case": name, "rollouts": 0, "network": "ap", "plan_ms_median": median,
+            "plan_ms_p95": 1e3 * float(np.percentile(times, 95)), "compile_s": compile_time,
+            "expansions_median": float(config.depth), "nodes_median": float(config.depth),
+            "qps_median": 0.0, "converged_fraction": 1.0, "rollouts_ms_per_plan": 0.0,
+            "value_ms_per_plan": median, "value_ms_per_expansion": median / config.depth,
+            "value_us_per_node": 1e3 * median / config.depth, "other_ms_per_plan": 0.0,
+            "rollout_ms_by_bucket": {}, "budget_s": None, "budget_ms_median": median,
+            "budget_ms_p95": 1e3 * float(np.percentile(times, 95)),
+            "budget_converged_fraction": 1.0, "budget_expansions_median": float(config.depth),
+            "budget_rollout_node_fraction": 0.0}
+
+
+def run_case(name: str, config: search.PlannerConfig, kind: str | None, setup: MPCSetup,
+             root: search.Root, repeats: int, budget: float, network=None) -> dict:
+    """The figures of one planner from one root (``network``: (function, params) of the VF or
+    the AP for ``kind`` 'vf' / 'ap')."""
+    if kind == "ap":
+        return _policy_case(name, config, setup, root, repeats, network)
+    value_fn, params = network if kind == "vf" else (None, None)
+    use_value = kind == "vf"
     evaluator = evaluators.for_planner(config, setup, value_fn)
     late = evaluators.late_for_planner(config, value_fn)
     start = time.perf_counter()
@@ -108,8 +141,9 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
                   for b in buckets} if config.rollouts else {}
     rollout_time = sum(per_bucket[buckets[np.searchsorted(buckets, k)]] for k in counts) / len(
         results) if config.rollouts else 0.0
-    value_time = (_value_seconds(value_fn, params, value.feature_size(config.depth), 20)
-                  * expansions.mean()) if use_value else 0.0
+    per_expansion = _value_seconds(value_fn, params, value.feature_size(config.depth), 20) \
+        if use_value else 0.0
+    value_time = per_expansion * expansions.mean()
     # The control loop's budgeted search (compiling both of its phases first).
     for fraction in (0.0, 1.0):
         search.plan_with_budget(jax.random.key(0), root, params, config=config, setup=setup,
@@ -129,7 +163,7 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
         with_rollouts.append(float(np.mean(~np.isnan(simulated))) if simulated.size else 0.0)
     median = float(np.median(times))
     row = {
-        "case": name, "rollouts": config.rollouts, "value_function": use_value,
+        "case": name, "rollouts": config.rollouts, "network": kind,
         "plan_ms_median": 1e3 * median, "plan_ms_p95": 1e3 * float(np.percentile(times, 95)),
         "compile_s": compile_time,
         "expansions_median": float(np.median(expansions)),
@@ -138,6 +172,8 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
         "converged_fraction": float(np.mean([int(r.status) == search.Status.CONVERGED
                                              for r in results])),
         "rollouts_ms_per_plan": 1e3 * rollout_time, "value_ms_per_plan": 1e3 * value_time,
+        "value_ms_per_expansion": 1e3 * per_expansion,
+        "value_us_per_node": 1e6 * per_expansion / contact.NUM_CONTACTS,
         "other_ms_per_plan": 1e3 * max(float(np.mean(times)) - rollout_time - value_time, 0.0),
         "rollout_ms_by_bucket": {str(b): 1e3 * t for b, t in per_bucket.items()},
         "budget_s": budget, "budget_ms_median": 1e3 * float(np.median(budget_times)),
@@ -153,25 +189,37 @@ def run_case(name: str, config: search.PlannerConfig, use_value: bool, setup: MP
 def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
         roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
-        with_optimality: bool = False) -> dict:
+        with_optimality: bool = False, value_checkpoint: str = VALUE_FUNCTION,
+        policy_checkpoint: str | None = None) -> dict:
+    """Benchmarks the cases ``which`` (letters of :func:`cases`) from ``roots``; 'e' (AP) needs
+    ``policy_checkpoint``. Returns the report (also printed as a table)."""
     setup = MPCSetup() if setup is None else setup
     config = search.PlannerConfig() if config is None else config
+    if "e" in which and policy_checkpoint is None:
+        raise ValueError("case e (the action policy) needs --policy CHECKPOINT")
+    networks = {}
+    if {"c", "d"} & set(which):
+        networks["vf"] = load_for_planner(value_checkpoint, "vf", config.depth)
+    if "e" in which:
+        networks["ap"] = load_for_planner(policy_checkpoint, "ap", config.depth)
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__,
-              "planner": dataclasses.asdict(config), "cases": []}
+              "planner": dataclasses.asdict(config), "value_checkpoint": value_checkpoint,
+              "policy_checkpoint": policy_checkpoint, "cases": []}
     print(f"device {report['device']}; tree dt {config.tree_dt} s, horizon {config.horizon} s, "
           f"c = {config.exploration}, budget {1e3 * budget:.0f} ms")
     print(f"{'case':<20} {'root':<8} {'median ms':>9} {'p95 ms':>8} {'exp':>5} {'nodes':>6} "
           f"{'QPs':>7} {'conv':>5} {'compile s':>9} {'QP ms':>7} {'VF ms':>6} {'rest ms':>7} "
-          f"{'budget: ms p95':>14} {'conv':>5} {'exp':>4} {'QP nodes':>8}")
+          f"{'VF µs/node':>10} {'budget: ms p95':>14} {'conv':>5} {'exp':>4} {'QP nodes':>8}")
     for root_name in roots:
         problem, timers = walking_root(setup, PUSH_VELOCITY if root_name == "pushed" else 0.0)
         root = search.Root(problem, timers)
-        for name, case_config, use_value in cases(config, parallel):
+        for name, case_config, kind in cases(config, parallel):
             if name[0] not in which:
                 continue
             print(f"{name:<20} {root_name:<8} … compiling and timing", flush=True)
-            row = run_case(name, case_config, use_value, setup, root, repeats, budget)
+            row = run_case(name, case_config, kind, setup, root, repeats, budget,
+                           networks.get(kind))
             row["root"] = root_name
             report["cases"].append(row)
             print(f"{name:<20} {root_name:<8} {row['plan_ms_median']:>9.1f} "
@@ -179,7 +227,8 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
                   f"{row['nodes_median']:>6.0f} {row['qps_median']:>7.0f} "
                   f"{row['converged_fraction']:>5.2f} {row['compile_s']:>9.1f} "
                   f"{row['rollouts_ms_per_plan']:>7.1f} {row['value_ms_per_plan']:>6.2f} "
-                  f"{row['other_ms_per_plan']:>7.1f} {row['budget_ms_p95']:>14.1f} "
+                  f"{row['other_ms_per_plan']:>7.1f} {row['value_us_per_node']:>10.1f} "
+                  f"{row['budget_ms_p95']:>14.1f} "
                   f"{row['budget_converged_fraction']:>5.2f} "
                   f"{row['budget_expansions_median']:>4.0f} "
                   f"{100 * row['budget_rollout_node_fraction']:>7.0f}%", flush=True)
@@ -192,7 +241,9 @@ def main(args) -> None:
     setup = MPCSetup() if args.setup is None else args.setup
     report = run(repeats=args.repeats, budget=args.budget, setup=setup,
                  which=tuple(args.cases), roots=tuple(args.roots),
-                 parallel=tuple(args.parallel), with_optimality=args.optimality)
+                 parallel=tuple(args.parallel), with_optimality=args.optimality,
+                 value_checkpoint=args.checkpoint or VALUE_FUNCTION,
+                 policy_checkpoint=args.policy)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

@@ -93,8 +93,13 @@ def _parser() -> argparse.ArgumentParser:
                          help="timed plans per case")
     planner.add_argument("--budget", type=_positive_float, default=0.08,
                          help="wall-clock budget of the budgeted search [s]")
-    planner.add_argument("--cases", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"],
-                         help="a: vanilla M=120, b: M=5, c: hybrid M=5 + MLP")
+    planner.add_argument("--cases", nargs="+", default=["a", "b", "c", "d"],
+                         choices=["a", "b", "c", "d", "e"],
+                         help="a: vanilla M=120, b: M=5, c: hybrid M=5 + VF, d: VF only, "
+                              "e: action policy (needs --policy) (default: a b c d)")
+    planner.add_argument("--checkpoint", metavar="DIR",
+                         help="value function of cases c, d (default: the shipped one)")
+    planner.add_argument("--policy", metavar="DIR", help="action-policy checkpoint of case e")
     planner.add_argument("--roots", nargs="+", default=["walking", "pushed"],
                          choices=["walking", "pushed"])
     planner.add_argument("--parallel", type=_positive_int, nargs="+", default=[1],
@@ -127,7 +132,9 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--exact-count", type=_positive_int, default=200)
     every.add_argument("--planner-repeats", type=_positive_int, default=5)
     every.add_argument("--budget", type=_positive_float, default=0.08)
-    every.add_argument("--cases", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c"])
+    every.add_argument("--cases", nargs="+", default=["a", "b", "c", "d"],
+                       choices=["a", "b", "c", "d", "e"])
+    every.add_argument("--policy", metavar="DIR", help="action-policy checkpoint of case e")
     every.add_argument("--parallel", type=_positive_int, nargs="+", default=[1, 2, 4, 8],
                        help="K, parallel expansions of the vanilla case (default: 1 2 4 8)")
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
@@ -311,6 +318,22 @@ def exit_on_interrupt(message: str):
         reader.close()
 
 
+def _check_networks(args) -> None:
+    """UsageError unless the networks ``bench planner|all`` needs are there and of their kind
+    (before anything compiles)."""
+    from mcts_gait import VALUE_FUNCTION
+    from train.train import CheckpointError, load
+    if "e" in args.cases and not args.policy:
+        raise UsageError("case e (the action policy) needs --policy CHECKPOINT")
+    try:
+        if {"c", "d"} & set(args.cases):
+            load(getattr(args, "checkpoint", None) or VALUE_FUNCTION, "vf")
+        if "e" in args.cases:
+            load(args.policy, "ap")
+    except CheckpointError as err:
+        raise UsageError(str(err)) from None
+
+
 def _train(args) -> int:
     from mcts_gait import train_command
     from mpc_jax.config import from_dict, parse_overrides
@@ -426,6 +449,8 @@ def _dispatch(args) -> int:
             check_output_folder(os.path.dirname(os.path.abspath(args.json)), "--json")
         if args.benchmark == "all":
             check_output_folder(args.out)
+        if args.benchmark in ("planner", "all"):
+            _check_networks(args)
         with exit_on_interrupt(f"during bench {args.benchmark}"):
             if args.benchmark == "qp":
                 from mcts_gait import bench_qp

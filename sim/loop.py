@@ -39,13 +39,14 @@ class Simulation:
                                                              config.sim.timestep)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
         self.data = mujoco.MjData(self.model)
+        from train.train import load_for_planner
         value_fn, self.network_params, self.policy_fn = None, None, None
         if config.sim.value_function and config.sim.gait == "mcts":
-            value_fn, self.network_params = _network(config.sim.value_function, "vf",
-                                                     config.planner.depth)
+            value_fn, self.network_params = load_for_planner(config.sim.value_function, "vf",
+                                                             config.planner.depth)
         if config.sim.gait == "policy":
-            self.policy_fn, self.network_params = _network(config.sim.policy, "ap",
-                                                           config.planner.depth)
+            self.policy_fn, self.network_params = load_for_planner(config.sim.policy, "ap",
+                                                                   config.planner.depth)
         self.evaluator = evaluators.for_planner(config.planner, self.setup, value_fn) \
             if config.sim.gait == "mcts" else None
         self.late_evaluator = evaluators.late_for_planner(config.planner, value_fn)
@@ -266,18 +267,6 @@ class Simulation:
                                             late_evaluator=self.late_evaluator, budget=1e3,
                                             late_after=share)
         return time.perf_counter() - start
-
-
-def _network(path: str, kind: str, depth: int):
-    """(function, params) of the network checkpoint at ``path`` for the planner; CheckpointError
-    unless it holds a network of ``kind`` ('vf' or 'ap') trained on trees of ``depth``."""
-    from train.model import network_function
-    from train.train import CheckpointError, load
-    network, meta = load(path, kind)
-    if meta["depth_limit"] != depth:
-        raise CheckpointError(f"{path} was trained on trees of depth {meta['depth_limit']}, "
-                              f"the planner's depth is {depth}")
-    return network_function(network)
 
 
 def run(config: RunConfig, log_dir: str, seed: int = 0,

@@ -70,6 +70,8 @@ BAD_INPUTS = [
     (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
     (["bench", "qp", "--config", "{binary}"], "not a YAML text file"),
     (["bench", "planner", "--budget", "0"], "--budget: must be positive"),
+    (["bench", "planner", "--cases", "e"], "case e (the action policy) needs --policy"),
+    (["bench", "planner", "--cases", "e", "--policy", "{vf}"], "holds a value function, not"),
     (["bench", "planner", "--json", "{file}/out.json"], "--json {file}: exists and is not a"),
     (["bench", "soak", "--duration", "-1"], "--duration: must be positive"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),

@@ -32,7 +32,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from train.dataset import NodeFilter, TreeDataset
-from train.model import NETWORKS, PolicyNetwork, ValueNetwork
+from train.model import NETWORKS, PolicyNetwork, ValueNetwork, network_function
 
 CHECKPOINT_FORMAT = "mcts-gait value function"     # (the AP's too: the model is in its meta)
 
@@ -298,6 +298,17 @@ def load(folder: str, model: str | None = None) -> tuple[ValueNetwork | PolicyNe
     restore(folder, model)
     model.eval()
     return model, meta
+
+
+def load_for_planner(folder: str, model: str, depth_limit: int):
+    """(function, params) of the checkpoint's network for the planner (``network_function``:
+    the VF's costs or the AP's logits); CheckpointError unless it holds a network of ``model``
+    ('vf' or 'ap') trained on trees of depth ``depth_limit`` (the planner's H)."""
+    network, meta = load(folder, model)
+    if meta["depth_limit"] != depth_limit:
+        raise CheckpointError(f"{folder} was trained on trees of depth {meta['depth_limit']}, "
+                              f"the planner's depth is {depth_limit}")
+    return network_function(network)
 
 
 def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = False,
