@@ -158,12 +158,20 @@ def _parser() -> argparse.ArgumentParser:
     gen = commands.add_parser("generate", help="write a dataset of MCTS trees on MJX")
     _generate_arguments(gen, bench=False)
     gen.add_argument("--robots", type=_positive_int, default=8,
-                     help="robots simulated in parallel (a multiple of the device count)")
+                     help="robots simulated in parallel by this process (a multiple of its "
+                          "device count)")
     gen.add_argument("--trees", type=_positive_int, required=True,
                      help="stop once the dataset holds at least this many trees")
     gen.add_argument("--out", required=True, help="dataset folder (the same command continues it)")
     gen.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    gen.add_argument("--processes", type=_positive_int, default=1,
+                     help="processes writing the one dataset together (jax.distributed; "
+                          "start one per process with its --process-id; default: 1)")
+    gen.add_argument("--process-id", type=_non_negative_int, default=0,
+                     help="this process's index, 0 … --processes − 1")
+    gen.add_argument("--coordinator", metavar="HOST:PORT", default="localhost:12357",
+                     help="address of process 0's coordinator (default: localhost:12357)")
     train = commands.add_parser("train", help="train the value function (or the action "
                                               "policy) on tree datasets")
     train.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
@@ -223,7 +231,6 @@ CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot"
 
 def _select_device(device: str | None) -> None:
     """Must run before JAX computes anything; checks that the platform exists."""
-    os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)
     if device is not None:
         import jax
         jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda,cpu"}[device])
@@ -369,10 +376,10 @@ def _generate(args) -> int:
     if args.command == "generate":
         check_output_folder(args.out)
         import jax
-        if args.robots % len(jax.devices()):
-            raise UsageError(f"--robots {args.robots} does not split over the "
-                             f"{len(jax.devices())} devices: use a multiple of "
-                             f"{len(jax.devices())}")
+        local = len(jax.local_devices())
+        if args.robots % local:
+            raise UsageError(f"--robots {args.robots} does not split over the {local} "
+                             f"devices: use a multiple of {local}")
         with exit_on_interrupt("during generate: the dataset keeps the shards written; the "
                                "same command continues it"):
             try:
@@ -404,7 +411,29 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
+def _start_processes(args) -> None:
+    """``generate --processes N``: joins the ``jax.distributed`` run (before JAX computes)."""
+    if getattr(args, "processes", 1) == 1:
+        return
+    if args.process_id >= args.processes:
+        raise UsageError(f"--process-id {args.process_id} is not one of the {args.processes} "
+                         f"processes (0 … {args.processes - 1})")
+    import jax
+    if args.device is not None:
+        jax.config.update("jax_platforms", {"cpu": "cpu", "gpu": "cuda,cpu"}[args.device])
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.processes, process_id=args.process_id)
+    except Exception as err:                      # JAX raises several kinds
+        raise UsageError(f"cannot join the {args.processes} processes at {args.coordinator}: "
+                         f"{str(err).strip().splitlines()[0]}") from None
+    # Each process computes on its own devices (JAX's default is the first global device).
+    jax.config.update("jax_default_device", jax.local_devices()[0])
+
+
 def _dispatch(args) -> int:
+    os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)        # before JAX starts a backend
+    _start_processes(args)
     _select_device(getattr(args, "device", None))
     from mpc_jax.config import ConfigError
     try:

@@ -16,8 +16,10 @@ def main(args, config: GenerateConfig) -> int:
     done = 0
     if os.path.isfile(os.path.join(args.out, "manifest.json")):
         done = dataset.read_manifest(args.out)["trees"]
-    devices = jax.devices()
-    print(f"generate: {args.robots} robots on {len(devices)} {devices[0].platform} device(s), "
+    devices = jax.local_devices()
+    where = f" (process {args.process_id} of {args.processes})" if args.processes > 1 else ""
+    print(f"generate{where}: {args.robots} robots on {len(devices)} {devices[0].platform} "
+          f"device(s), "
           f"M = {config.planner.rollouts}, dt = {config.planner.tree_dt} s → {args.out}"
           + (f" (continuing: {done} trees)" if done else ""), flush=True)
     bar = None if args.no_progress else tqdm(total=args.trees, initial=min(done, args.trees),

@@ -220,12 +220,13 @@ class BatchSimulation:
         self.model, self.index, params = robot.compile_world(config.model or None, self.terrain,
                                                              config.episode.timestep)
         self.setup = MPCSetup(robot=params, mpc=config.mpc, solver=config.solver)
-        self.mjx_model = mjx.put_model(self.model)
+        device = jax.local_devices()[0]     # (MJX's default is the first *global* device)
+        self.mjx_model = mjx.put_model(self.model, device=device)
         data = mujoco.MjData(self.model)
         data.qpos[:] = robot.standing_qpos(self.model, self.index,
                                            self.terrain.height(0.0, 0.0))
         mujoco.mj_forward(self.model, data)
-        self._initial_data = mjx.put_data(self.model, data)
+        self._initial_data = mjx.put_data(self.model, data, device=device)
         self._limits = jnp.asarray(self.index.torque_limits)
         self.round = jax.jit(self._round)
 

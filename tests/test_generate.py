@@ -190,3 +190,42 @@ def test_kill_9_then_the_same_command_gives_the_same_dataset(tiny_dataset, tmp_p
                     dataset.TreeDataset(str(reference)).shards(), strict=True):
         for name in dataset.TREE_ARRAYS + dataset.NODE_ARRAYS:
             np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_two_processes_write_one_dataset(tiny_dataset, tmp_path):
+    """``generate --processes 2`` started twice (jax.distributed on CPU, one device each): one
+    manifest, each process its own robots, episodes and shards; process 0's first shard is the
+    single-process run's (same key, same robots)."""
+    import socket
+    reference, _ = tiny_dataset
+    out = tmp_path / "two"
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env.pop("XLA_FLAGS", None)
+    processes = [subprocess.Popen(_command(out) + [
+        "--processes", "2", "--process-id", str(i), "--coordinator", f"localhost:{port}"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for p in processes:
+        stdout, stderr = p.communicate(timeout=900)
+        assert p.returncode == 0, stderr[-2000:]
+        assert "of 2)" in stdout
+    manifest = dataset.read_manifest(str(out))
+    assert manifest["processes"] == 2 and manifest["trees"] >= TREES
+    assert set(manifest["states"]) == {"0", "1"}
+    by_process = {0: [], 1: []}
+    for entry in manifest["shards"]:
+        by_process[entry["process"]].append(dataset.load_shard(str(out), entry))
+    assert by_process[0] and by_process[1]
+    robots = {p: set(np.concatenate([a["robot"] for a in shards]).tolist())
+              for p, shards in by_process.items()}
+    assert robots == {0: {0, 1}, 1: {2, 3}}
+    episodes = [set(np.concatenate([a["episode"] for a in by_process[p]]).tolist())
+                for p in (0, 1)]
+    assert not episodes[0] & episodes[1]
+    first = dataset.load_shard(str(reference), dataset.read_manifest(str(reference))["shards"][0])
+    for name in dataset.TREE_ARRAYS + dataset.NODE_ARRAYS:
+        np.testing.assert_array_equal(by_process[0][0][name], first[name], err_msg=name)
+    assert dataset.TreeDataset(str(out)).trees == manifest["trees"]

@@ -1,10 +1,12 @@
 """The tree dataset: shards of MCTS trees on disk, a manifest, and a streaming reader.
 
-Layout of a dataset folder (schema version 1)::
+Layout of a dataset folder (schema version 2)::
 
     manifest.json              what the folder holds (the commit point of every write)
+    manifest.lock              the lock the writing processes take to update the manifest
     shard-PPP-IIIIII.npz       trees of process PPP, shard IIIIII (numpy .npz, uncompressed)
-    state-PPP-IIIIII.npz       the generator's state after that shard (to resume), newest only
+    state-PPP-IIIIII.npz       process PPP's generator state after that shard (to resume),
+                               newest only
 
 A shard holds T trees and the N nodes they have together:
 
@@ -28,15 +30,18 @@ array                     shape, dtype  meaning
 
 A node's VF input is ``value.node_features(root_features[t], sequence[n])`` (30 + 4H values);
 the root itself (no rollouts) is not stored. The manifest lists every shard with its tree and
-node counts and the SHA-256 of its bytes, the config (and its hash), seed, batch size and schema
+node counts, its process and the SHA-256 of its bytes, the config (and its hash), seed, batch
+size per process, process count, each process's newest state (``states``) and the schema
 version. Every file is written to a temporary name and renamed (atomic on POSIX), the manifest
-last, so a run killed at any moment leaves a dataset of the shards the manifest lists, and
-resumes from the state saved with the last of them.
+last, so a run killed at any moment leaves a dataset of the shards the manifest lists, and each
+process resumes from the state saved with its last shard. Schema 1 (one process, its state under
+``state``) is read as schema 2.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -50,7 +55,8 @@ from mcts_jax import value
 from mcts_jax.search import Status
 from mcts_jax.value import ROOT_FEATURES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)           # 1: one process, its state under "state"
 FORMAT = "mcts-gait tree dataset"
 TREE_ARRAYS = ("root_features", "plan", "status", "expansions", "robot", "episode", "time",
                "params", "node_offset")
@@ -101,42 +107,66 @@ def read_manifest(folder: str) -> dict:
         raise DatasetError(f"cannot read {path}: {err}") from err
     if manifest.get("format") != FORMAT:
         raise DatasetError(f"{path} is not a tree-dataset manifest")
-    if manifest.get("schema") != SCHEMA_VERSION:
+    if manifest.get("schema") not in READABLE_SCHEMAS:
         raise DatasetError(f"{path} has schema version {manifest.get('schema')}; this version "
-                           f"of mcts-gait reads version {SCHEMA_VERSION}")
+                           f"of mcts-gait reads versions {', '.join(map(str, READABLE_SCHEMAS))}")
+    if manifest["schema"] == 1:                     # read as schema 2: one process
+        state = manifest.pop("state")
+        manifest.update(processes=1, states={} if state is None else {"0": state})
     return manifest
 
 
 class DatasetWriter:
     """Writes shards and the manifest of one dataset folder (see the module doc).
 
-    Opening a folder that already holds a dataset continues it: the config hash, seed and batch
-    size must match (else DatasetError), and :attr:`resume_state` names the state file to
-    continue from. Shards on disk that the manifest does not list (a run killed mid-write) are
-    overwritten."""
+    Opening a folder that already holds a dataset continues it: the config hash, seed, batch
+    size and process count must match (else DatasetError), and :attr:`resume_state` names this
+    process's state file to continue from. Several processes (``process`` 0 … ``processes`` − 1,
+    e.g. of ``jax.distributed``) write into one folder: each its own shards and state, the one
+    manifest updated under an exclusive file lock (``manifest.lock``; POSIX ``flock``). Shards on
+    disk that the manifest does not list (a run killed mid-write) are overwritten."""
 
     def __init__(self, folder: str, *, config, seed: int, robots: int, depth_limit: int,
-                 parameter_names: Sequence[str], process: int = 0):
+                 parameter_names: Sequence[str], process: int = 0, processes: int = 1):
+        if not 0 <= process < processes:
+            raise ValueError(f"process {process} is not one of {processes} processes")
         self.folder, self.process = folder, process
         os.makedirs(folder, exist_ok=True)
-        identity = {"config_hash": config_hash(config), "seed": seed, "robots": robots}
-        if os.path.isfile(os.path.join(folder, "manifest.json")):
-            self.manifest = read_manifest(folder)
+        identity = {"config_hash": config_hash(config), "seed": seed, "robots": robots,
+                    "processes": processes}
+        fresh = {"format": FORMAT, "schema": SCHEMA_VERSION, **identity,
+                 "config": dataclasses.asdict(config), "depth_limit": depth_limit,
+                 "feature_size": ROOT_FEATURES + 4 * depth_limit,
+                 "parameter_names": list(parameter_names), "shards": [], "trees": 0,
+                 "nodes": 0, "rounds": 0, "states": {}}
+
+        def check(manifest):
+            if manifest is None:
+                return fresh
             for name, wanted in identity.items():
-                if self.manifest[name] != wanted:
+                if manifest[name] != wanted:
                     raise DatasetError(
-                        f"{folder} holds a dataset generated with {name} "
-                        f"{self.manifest[name]!r}, not {wanted!r}: use another --out folder "
-                        "(or the same command as before to continue it)")
-        else:
-            self.manifest = {"format": FORMAT, "schema": SCHEMA_VERSION, **identity,
-                             "config": dataclasses.asdict(config), "depth_limit": depth_limit,
-                             "feature_size": ROOT_FEATURES + 4 * depth_limit,
-                             "parameter_names": list(parameter_names), "shards": [],
-                             "trees": 0, "nodes": 0, "rounds": 0, "state": None}
+                        f"{folder} holds a dataset generated with {name} {manifest[name]!r}, "
+                        f"not {wanted!r}: use another --out folder (or the same command as "
+                        "before to continue it)")
+            return manifest
+        self._update(check)
+
+    def _update(self, change) -> None:
+        """Re-reads the manifest under the folder's lock, applies ``change(manifest or None) ->
+        manifest`` and commits the result (atomic rename)."""
+        with open(os.path.join(self.folder, "manifest.lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            exists = os.path.isfile(os.path.join(self.folder, "manifest.json"))
+            manifest = change(read_manifest(self.folder) if exists else None)
+            manifest["schema"] = SCHEMA_VERSION
+            text = json.dumps(manifest, indent=1).encode()
+            _atomic_write(os.path.join(self.folder, "manifest.json"), lambda f: f.write(text))
+            self.manifest = manifest
 
     @property
     def trees(self) -> int:
+        """Trees in the dataset (all processes, as of this writer's last manifest update)."""
         return self.manifest["trees"]
 
     @property
@@ -145,8 +175,8 @@ class DatasetWriter:
 
     @property
     def resume_state(self) -> str | None:
-        """Path of the generator state to continue from (None: start afresh)."""
-        state = self.manifest["state"]
+        """Path of this process's generator state to continue from (None: start afresh)."""
+        state = self.manifest["states"].get(str(self.process))
         return None if state is None else os.path.join(self.folder, state)
 
     def write_shard(self, arrays: dict[str, np.ndarray], rounds: int,
@@ -156,7 +186,7 @@ class DatasetWriter:
         missing = set(TREE_ARRAYS + NODE_ARRAYS) - set(arrays)
         if missing:
             raise ValueError(f"a shard needs the arrays {sorted(missing)}")
-        index = len(self.manifest["shards"])
+        index = sum(entry["process"] == self.process for entry in self.manifest["shards"])
         name = f"shard-{self.process:03d}-{index:06d}.npz"
         path = os.path.join(self.folder, name)
         _atomic_write(path, lambda f: np.savez(f, **arrays))
@@ -165,12 +195,15 @@ class DatasetWriter:
         trees, nodes = len(arrays["robot"]), len(arrays["target"])
         entry = {"file": name, "trees": trees, "nodes": nodes, "sha256": _sha256(path),
                  "process": self.process}
-        old_state = self.manifest["state"]
-        self.manifest["shards"].append(entry)
-        self.manifest.update(trees=self.trees + trees, nodes=self.manifest["nodes"] + nodes,
-                             rounds=self.rounds + rounds, state=state_name)
-        text = json.dumps(self.manifest, indent=1).encode()
-        _atomic_write(os.path.join(self.folder, "manifest.json"), lambda f: f.write(text))
+        old_state = self.manifest["states"].get(str(self.process))
+
+        def commit(manifest):
+            manifest["shards"].append(entry)
+            manifest.update(trees=manifest["trees"] + trees, nodes=manifest["nodes"] + nodes,
+                            rounds=manifest["rounds"] + rounds)
+            manifest["states"][str(self.process)] = state_name
+            return manifest
+        self._update(commit)
         if old_state is not None and old_state != state_name:
             try:
                 os.remove(os.path.join(self.folder, old_state))

@@ -84,20 +84,23 @@ def sharded_round(simulation: mjx_loop.BatchSimulation, sharding: NamedSharding)
                                  out_specs=spec, check_vma=False))
 
 
-def host_trees(record: mjx_loop.RoundRecord, round_index: int) -> dict[str, np.ndarray]:
-    """The planned trees of one round as the dataset's tree and node arrays (numpy)."""
+def host_trees(record: mjx_loop.RoundRecord, round_index: int,
+               first_robot: int = 0) -> dict[str, np.ndarray]:
+    """The planned trees of one round as the dataset's tree and node arrays (numpy); robot
+    ids count from ``first_robot`` (a process's offset)."""
     r = jax.device_get(record)
-    robots = np.flatnonzero(r.planned)
-    valid = r.node_valid[robots]                                    # [T, C]
+    local = np.flatnonzero(r.planned)
+    robots = local + first_robot
+    valid = r.node_valid[local]                                     # [T, C]
     counts = valid.sum(axis=1)
     tree_of, node_of = np.nonzero(valid)
-    chosen = robots[tree_of]
+    chosen = local[tree_of]
     return {
-        "root_features": r.root_features[robots].astype(np.float32),
-        "plan": r.plan[robots].astype(np.int8), "status": r.status[robots].astype(np.int8),
-        "expansions": r.expansions[robots].astype(np.int32),
-        "robot": robots.astype(np.int32), "episode": episode_id(robots, r.episode[robots]),
-        "time": r.time[robots].astype(np.float32), "params": r.params[robots].astype(np.float32),
+        "root_features": r.root_features[local].astype(np.float32),
+        "plan": r.plan[local].astype(np.int8), "status": r.status[local].astype(np.int8),
+        "expansions": r.expansions[local].astype(np.int32),
+        "robot": robots.astype(np.int32), "episode": episode_id(robots, r.episode[local]),
+        "time": r.time[local].astype(np.float32), "params": r.params[local].astype(np.float32),
         "node_offset": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
         "sequence": r.sequence[chosen, node_of].astype(np.int8),
         "target": r.target[chosen, node_of].astype(np.float32),
@@ -155,16 +158,23 @@ def generate(config: GenerateConfig, *, robots: int, trees: int, out: str, seed:
     (the last shard completes its rounds). ``on_round(trees_this_round, seconds)`` is called
     after every round (the progress bar); ``stop_after_shards`` stops early (for tests).
 
+    Under ``jax.distributed`` every process runs this with the same arguments: each its own
+    ``robots`` robots on its local devices (robot ids from process · robots, PRNG key
+    ``fold_in(key(seed), process)`` for processes > 0), its own shards and state, into the one
+    folder and manifest; all stop once the dataset as a whole holds ``trees``.
+
     Returns a summary: trees, nodes, shards, rounds, seconds and whether it resumed."""
     if trees < 1:
         raise ValueError(f"trees must be at least 1, got {trees}")
+    process, processes = jax.process_index(), jax.process_count()
     simulation = mjx_loop.BatchSimulation(robots, config.batch())
     writer = DatasetWriter(out, config=config, seed=seed, robots=robots,
                            depth_limit=config.planner.depth,
                            parameter_names=randomize.PARAMETER_NAMES,
-                           process=jax.process_index())
-    sharding = robot_sharding(robots, devices)
-    state = simulation.init(jax.random.key(seed))
+                           process=process, processes=processes)
+    sharding = robot_sharding(robots, jax.local_devices() if devices is None else devices)
+    key = jax.random.key(seed)
+    state = simulation.init(key if process == 0 else jax.random.fold_in(key, process))
     resumed = writer.resume_state is not None
     if resumed:
         state = load_state(writer.resume_state, state)
@@ -176,7 +186,7 @@ def generate(config: GenerateConfig, *, robots: int, trees: int, out: str, seed:
         for _ in range(config.dataset.rounds_per_shard):
             began = time.perf_counter()
             state, record = round_function(state)
-            parts.append(host_trees(record, writer.rounds + len(parts)))
+            parts.append(host_trees(record, writer.rounds + len(parts), process * robots))
             if on_round is not None:
                 on_round(len(parts[-1]["robot"]), time.perf_counter() - began)
         writer.write_shard(merge_trees(parts), len(parts), save_state(state))
