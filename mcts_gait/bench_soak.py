@@ -11,21 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
-import time
 
 import numpy as np
 
+from mcts_gait.processes import run_all, run_command
+
 MARKS = (60.0, 300.0, 600.0)          # simulated seconds
-
-
-def _command(planner: str, duration: float, out: str, overrides: list[str]) -> list[str]:
-    command = [sys.executable, "-m", "mcts_gait.cli", "run", "--planner", planner,
-               "--duration", str(duration), "--out", out, "--no-progress"]
-    for item in overrides:
-        command += ["--set", item]
-    return command
 
 
 def _memory_at(health: dict, mark: float) -> float | None:
@@ -59,31 +50,12 @@ def summarise(folder: str) -> dict:
 
 def main(args) -> int:
     overrides = list(args.set or [])
-    pending = [(planner, os.path.join(args.out, planner)) for planner in args.planners]
-    running, failed = [], []
-    print(f"soak: {len(pending)} runs of {args.duration:g} simulated s, {args.jobs} at a time "
+    runs = [(planner, run_command(os.path.join(args.out, planner), planner, overrides,
+                                  args.duration), os.path.join(args.out, planner))
+            for planner in args.planners]
+    print(f"soak: {len(runs)} runs of {args.duration:g} simulated s, {args.jobs} at a time "
           f"(logs under {args.out})", flush=True)
-    start = time.perf_counter()
-    while pending or running:
-        while pending and len(running) < args.jobs:
-            planner, out = pending.pop(0)
-            os.makedirs(out, exist_ok=True)
-            stdout = open(os.path.join(out, "run.txt"), "w")
-            process = subprocess.Popen(_command(planner, args.duration, out, overrides),
-                                       stdout=stdout, stderr=subprocess.STDOUT)
-            running.append((planner, out, process, stdout))
-            print(f"  started {planner} (pid {process.pid})", flush=True)
-        time.sleep(1.0)
-        for entry in list(running):
-            planner, out, process, stdout = entry
-            if process.poll() is None:
-                continue
-            stdout.close()
-            running.remove(entry)
-            print(f"  {planner} finished with exit code {process.returncode} after "
-                  f"{time.perf_counter() - start:.0f} s", flush=True)
-            if process.returncode != 0:
-                failed.append(planner)
+    failed = run_all(runs, args.jobs)
     rows = [summarise(os.path.join(args.out, p)) for p in args.planners if p not in failed]
     marks = " ".join(f"{'RSS@' + format(m / 60, 'g') + 'min':>10}" for m in MARKS)
     print(f"{'gait':<6} {'sim s':>6} {'wall s':>7} {marks} {'growth':>7} {'fell':>5} "

@@ -188,6 +188,24 @@ def _parser() -> argparse.ArgumentParser:
     _device_argument(train)
     show = commands.add_parser("dataset", help="print a tree dataset's summary as JSON")
     show.add_argument("folder", help="dataset folder")
+    experiment = commands.add_parser("experiment", help="the paper's experiments on its "
+                                                        "push protocol: CSV, JSON, PNG")
+    experiment.add_argument("name", choices=("discretisation", "horizon", "replanning",
+                                             "learned", "eod", "periodic"),
+                            help="the figure of the paper (Figs. 3-4, 5, 6, 7, 8, 9)")
+    experiment.add_argument("--quick", action="store_true",
+                            help="one push at two swing phases, fewer settings, small M")
+    experiment.add_argument("--out", default=os.path.join("runs", "experiments"),
+                            help="folder of the runs and results (default: runs/experiments);"
+                                 " finished runs in it are not run again")
+    experiment.add_argument("--jobs", type=_positive_int, default=2,
+                            help="runs in parallel, one process each (default: 2)")
+    experiment.add_argument("--value-function", metavar="DIR",
+                            help="value function of the learned planners (default: shipped)")
+    experiment.add_argument("--policy", metavar="DIR",
+                            help="action-policy checkpoint (adds the AP to 'learned')")
+    experiment.add_argument("--set", action="append", metavar="KEY=VALUE",
+                            help="config override passed to every run")
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
@@ -448,6 +466,10 @@ def _dispatch(args) -> int:
             return _train(args)
         if args.command == "generate" or getattr(args, "benchmark", None) == "generate":
             return _generate(args)
+        if args.command == "experiment":
+            from mcts_gait import experiments
+            check_output_folder(args.out)
+            return experiments.main(args)
         if args.command == "run":
             from mcts_gait import run
             from sim.config import load_run_config

@@ -41,7 +41,7 @@ STREAMS: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
             "finite": ((), bool)},
     "plans": {"time": ((), np.float64), "seconds": ((), np.float32),
               "expansions": ((), np.int32), "status": ((), np.int8), "fallback": ((), bool),
-              "finite": ((), bool)},
+              "finite": ((), bool), "predicted_cost": ((), np.float32)},
     "pushes": {"time": ((), np.float64)},
     "health": {"time": ((), np.float64), "rss_mb": ((), np.float32),
                "max_rss_mb": ((), np.float32)},

@@ -170,7 +170,8 @@ class Simulation:
                         sub, state, measurement, command, plan_gait, now)
                     writer.event("plans", time=now, seconds=seconds,
                                  expansions=int(result.expansions), status=int(result.status),
-                                 fallback=failed, finite=bool(np.isfinite(result.cost)))
+                                 fallback=failed, finite=bool(np.isfinite(result.cost)),
+                                 predicted_cost=float(result.cost))
                 with_mpc = schedule.due(step, cfg.mpc_every)
                 state, torques, timing, started, pushing, fallen = self._control(
                     state, timing, jnp.asarray(step, jnp.int32), measurement, gait, command,

@@ -14,7 +14,9 @@
   ``recovery_time``: from the push's start until the lateral velocity, averaged over 0.1 s, is
   back below 0.05 m/s after its peak; null if it is not, either before the next push or before
   the run ended (then ``still_recovering`` is true: the run was too short to tell).
-- planner: plan wall times (median, p95), expansions, fallbacks and ``plans_over_budget``
+- planner: plan wall times (median, p95), expansions, fallbacks, ``mean_predicted_cost`` (the
+  mean over the plans of the cost the planner expected of its plan, ``PlanResult.cost``: the
+  paper's prediction cost, to set against the tracking cost) and ``plans_over_budget``
   (plans slower than ``sim.plan_budget``; in the capped loop, ``realtime: false``, the simulation
   waits for every plan, so these are counted, not enforced).
 - health: non-finite values in the states, the MPC's forces/torques and the plans, MPC solves
@@ -139,6 +141,7 @@ def metrics(log: LogReader, config: RunConfig) -> dict:
         "plan_expansions_median": float(np.median(plans["expansions"]))
         if plan_ms.size else None,
         "fallbacks": int(plans["fallback"].sum()),
+        "mean_predicted_cost": _finite_mean(plans["predicted_cost"]),
         "plan_budget_ms": 1e3 * cfg.plan_budget,
         "realtime": bool(summary.get("realtime", cfg.realtime)),
         "plans_over_budget": int(np.sum(plans["seconds"] > cfg.plan_budget)),
@@ -149,6 +152,12 @@ def metrics(log: LogReader, config: RunConfig) -> dict:
         "max_rss_mb": float(health["max_rss_mb"].max()) if len(health["rss_mb"]) else None,
         "wall_seconds": float(summary.get("seconds", 0.0)),
     }
+
+
+def _finite_mean(values: np.ndarray) -> float | None:
+    """Mean of the finite entries (None if there are none)."""
+    finite = np.asarray(values, np.float64)[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else None
 
 
 def _standing_height(log: LogReader, settle_time: float) -> float:

@@ -246,7 +246,8 @@ def summary(folder: str) -> dict:
         robots.update(arrays["robot"].tolist())
     return {"folder": os.path.abspath(folder), "schema": manifest["schema"],
             "config_hash": manifest["config_hash"], "seed": manifest["seed"],
-            "robots": manifest["robots"], "trees": manifest["trees"],
+            "robots": manifest["robots"], "processes": manifest["processes"],
+            "trees": manifest["trees"],
             "nodes": manifest["nodes"], "episodes": len(episodes),
             "robots_with_trees": len(robots), "rounds": manifest["rounds"],
             "shards": len(manifest["shards"]), "depth_limit": manifest["depth_limit"],

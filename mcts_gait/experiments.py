@@ -1,0 +1,301 @@
+"""``mcts-gait experiment NAME``: the paper's experiments on its evaluation protocol.
+
+The protocol (paper Sec. II-E / IV): walk at 0.3 m/s on flat ground (unless stated), pushed
+sideways with 150 N for 100 ms every 3 s, 50 pushes: 10 at each of 0, 20, 40, 60 and 80 % of
+the swing phase. One *run* is one ``mcts-gait run`` process (a setting, a swing phase, its
+pushes), written to its own folder ``OUT/NAME/SETTING/phase-PP``; a run whose ``metrics.json``
+exists is skipped, so an interrupted experiment continues where it stopped. Runs go ``--jobs``
+at a time. Per setting the experiment reports falls, pushes survived, peak lateral velocity,
+time back to zero lateral velocity (recovery), the mean MPC tracking cost P̃ and its spread over
+the runs, the planner's predicted cost and plan times; it writes ``NAME.csv`` (one row per
+setting), ``NAME.json`` (every run's metrics) and ``NAME.png``.
+
+Vanilla planners run in the capped loop (the simulation waits for each plan: not real time);
+learned planners under the 80 ms budget. ``--quick`` shrinks every experiment (one push at two
+swing phases, fewer settings, small M) to minutes on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from collections.abc import Callable
+
+import numpy as np
+
+from mcts_gait import VALUE_FUNCTION
+from mcts_gait.processes import run_all, run_command
+
+VANILLA = ("planner.max_expansions=256", "planner.capacity=1024")
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """The evaluation protocol (see the module doc).
+
+    Attributes:
+      forward: commanded forward velocity [m/s].
+      push_force, push_duration, push_interval: the lateral pushes [N], [s], [s].
+      pushes_per_phase: pushes at each swing phase (paper: 10).
+      swing_phases: where in the swing phase the pushes start (paper: 0 … 0.8).
+      settle_time: standing before walking [s].
+    """
+
+    forward: float = 0.3
+    push_force: float = 150.0
+    push_duration: float = 0.1
+    push_interval: float = 3.0
+    pushes_per_phase: int = 10
+    swing_phases: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8)
+    settle_time: float = 0.5
+
+    @property
+    def duration(self) -> float:
+        """Simulated seconds of one run: its pushes and the last one's recovery interval."""
+        return self.settle_time + self.push_interval * (self.pushes_per_phase + 1)
+
+    def overrides(self, phase: float) -> list[str]:
+        return [f"sim.forward={self.forward}", f"sim.push.force={self.push_force}",
+                f"sim.push.duration={self.push_duration}",
+                f"sim.push.interval={self.push_interval}", f"sim.push.swing_phase={phase}",
+                f"sim.settle_time={self.settle_time}"]
+
+
+PAPER = Protocol()
+QUICK = Protocol(pushes_per_phase=1, swing_phases=(0.0, 0.4))
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One planner configuration of an experiment.
+
+    Attributes:
+      label: its name (a folder name).
+      planner: ``mcts-gait run --planner``.
+      overrides: ``--set`` items.
+      columns: what identifies it in the CSV (e.g. {"dt": 0.08, "M": 120}).
+      checkpoint: ``--checkpoint`` of a learned planner.
+    """
+
+    label: str
+    planner: str
+    overrides: tuple[str, ...] = ()
+    columns: dict = dataclasses.field(default_factory=dict)
+    checkpoint: str | None = None
+
+
+def _vanilla(label: str, rollouts: int, extra: tuple[str, ...] = (), **columns) -> Setting:
+    return Setting(label, "mcts", (f"planner.rollouts={rollouts}", *VANILLA, *extra),
+                   {"M": rollouts, **columns})
+
+
+def discretisation(quick: bool, networks: dict) -> list[Setting]:
+    """Figs. 3–4: tree step dt × rollouts M (tracking cost and plan time)."""
+    steps, rollouts = ((0.08,), (5, 30)) if quick else ((0.04, 0.08, 0.16), (5, 15, 30, 60, 120))
+    return [_vanilla(f"dt{dt:g}-M{m}", m, (f"planner.tree_dt={dt}",), dt=dt)
+            for dt in steps for m in rollouts]
+
+
+def horizon(quick: bool, networks: dict) -> list[Setting]:
+    """Fig. 5: dt 0.08 s, M 120, planning horizons 0.32 … 0.96 s (the MPC's horizon with it)."""
+    horizons, rollouts = ((0.32, 0.64), 5) if quick else ((0.32, 0.48, 0.64, 0.8, 0.96), 120)
+    return [_vanilla(f"h{h:g}", rollouts, (f"planner.horizon={h}",
+                                           f"mpc.horizon={round(h / 0.04)}"), horizon=h)
+            for h in horizons]
+
+
+def replanning(quick: bool, networks: dict) -> list[Setting]:
+    """Fig. 6: replanning frequencies (tracking against predicted cost)."""
+    every, rollouts = ((40, 80), 5) if quick else ((40, 80, 160), 120)
+    return [_vanilla(f"every{n}", rollouts, (f"sim.plan_every={n}",), replan_hz=1000 / n)
+            for n in every]
+
+
+def learned(quick: bool, networks: dict) -> list[Setting]:
+    """Fig. 7: vanilla against the value function alone, the action policy and the hybrid, in
+    distribution (the networks given; the paper also tests networks trained without pushes:
+    pass those with --value-function/--policy for the out-of-distribution rows)."""
+    vf = networks.get("vf") or VALUE_FUNCTION
+    settings = [_vanilla("vanilla", 5 if quick else 120),
+                Setting("hybrid", "hybrid", columns={"M": 5}, checkpoint=vf),
+                Setting("vf", "vf", columns={"M": 0}, checkpoint=vf)]
+    if networks.get("ap"):
+        settings.append(Setting("ap", "ap", columns={"M": 0}, checkpoint=networks["ap"]))
+    return settings
+
+
+def eod(quick: bool, networks: dict) -> list[Setting]:
+    """Fig. 8: out of the data's distribution — 0.6 m/s up a slope — vanilla, the value
+    function alone and the hybrid with 5 … 40 rollouts."""
+    slope = ("terrain.kind=slope", "terrain.slope=0.1", "sim.forward=0.6")
+    vf = networks.get("vf") or VALUE_FUNCTION
+    hybrid = (5,) if quick else (5, 10, 20, 40)
+    return ([_vanilla("vanilla", 5 if quick else 120, slope),
+             Setting("vf", "vf", slope, {"M": 0}, vf)]
+            + [Setting(f"hybrid-M{m}", "hybrid", (*slope, f"planner.rollouts={m}"), {"M": m}, vf)
+               for m in hybrid])
+
+
+def periodic(quick: bool, networks: dict) -> list[Setting]:
+    """Fig. 9: the non-gaited planner against trots of 1.4 Hz and 2 Hz (duty 0.6)."""
+    trot = [Setting(f"trot-{f:g}hz", "trot", (f"sim.trot_frequency={f}", "sim.trot_duty=0.6"),
+                    {"frequency": f}) for f in (1.4, 2.0)]
+    return [_vanilla("mcts", 5 if quick else 120)] + trot
+
+
+EXPERIMENTS: dict[str, Callable[[bool, dict], list[Setting]]] = {
+    "discretisation": discretisation, "horizon": horizon, "replanning": replanning,
+    "learned": learned, "eod": eod, "periodic": periodic}
+
+
+def run_folder(out: str, name: str, setting: Setting, phase: float) -> str:
+    return os.path.join(out, name, setting.label, f"phase-{round(100 * phase):02d}")
+
+
+def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
+        networks: dict | None = None, protocol: Protocol | None = None,
+        overrides: tuple[str, ...] = ()) -> dict:
+    """Runs (or continues) experiment ``name``; returns its summary (also written to disk)."""
+    protocol = protocol or (QUICK if quick else PAPER)
+    settings = EXPERIMENTS[name](quick, networks or {})
+    commands = []
+    for setting in settings:
+        for phase in protocol.swing_phases:
+            folder = run_folder(out, name, setting, phase)
+            if os.path.isfile(os.path.join(folder, "metrics.json")):
+                continue
+            items = [*protocol.overrides(phase), *setting.overrides, *overrides]
+            commands.append((f"{setting.label} phase {phase:g}", run_command(
+                folder, setting.planner, items, protocol.duration, setting.checkpoint),
+                folder))
+    total = len(settings) * len(protocol.swing_phases)
+    print(f"experiment {name}: {len(settings)} settings × {len(protocol.swing_phases)} swing "
+          f"phases, {protocol.pushes_per_phase} push(es) each; {total - len(commands)} of "
+          f"{total} runs already done; {jobs} at a time → {os.path.join(out, name)}",
+          flush=True)
+    failed = run_all(commands, jobs)
+    rows, runs = [], {}
+    for setting in settings:
+        metrics = []
+        for phase in protocol.swing_phases:
+            path = os.path.join(run_folder(out, name, setting, phase), "metrics.json")
+            if os.path.isfile(path):
+                with open(path) as f:
+                    metrics.append({"swing_phase": phase, **json.load(f)})
+        runs[setting.label] = metrics
+        rows.append(summarise(setting, metrics))
+    summary = {"experiment": name, "quick": quick, "protocol": dataclasses.asdict(protocol),
+               "rows": rows, "failed": failed}
+    write(out, name, summary, runs, settings)
+    return summary
+
+
+def summarise(setting: Setting, metrics: list[dict]) -> dict:
+    """One CSV row: a setting's figures over its runs."""
+    pushes = [p for m in metrics for p in m["pushes"]]
+    recovered = [p["recovery_time"] for p in pushes if p["recovery_time"] is not None]
+    costs = [m["mean_tracking_cost"] for m in metrics if m["mean_tracking_cost"] is not None]
+    predicted = [m["mean_predicted_cost"] for m in metrics
+                 if m.get("mean_predicted_cost") is not None]
+    plan_ms = [m["plan_ms_median"] for m in metrics if m["plan_ms_median"] is not None]
+
+    def mean(values):
+        return float(np.mean(values)) if values else None
+
+    return {"setting": setting.label, "planner": setting.planner, **setting.columns,
+            "runs": len(metrics), "falls": sum(m["fell"] for m in metrics),
+            "pushes": len(pushes), "recovered": len(recovered),
+            "mean_recovery_s": mean(recovered),
+            "mean_peak_lateral_velocity": mean([p["peak_lateral_velocity"] for p in pushes]),
+            "mean_tracking_cost": mean(costs),
+            "tracking_cost_std": float(np.std(costs)) if costs else None,
+            "mean_predicted_cost": mean(predicted),
+            "plan_ms_median": mean(plan_ms),
+            "plan_ms_p95": mean([m["plan_ms_p95"] for m in metrics
+                                 if m["plan_ms_p95"] is not None])}
+
+
+def lateral_responses(folder: str, window: float = 1.5,
+                      dt: float = 0.001) -> list[np.ndarray]:
+    """Per push of the run in ``folder``: the lateral velocity [m/s] from the push's start for
+    ``window`` seconds (a push less than 90 % of ``window`` before the run's end is left out;
+    the last may be shorter)."""
+    from sim.log import LogReader
+    log = LogReader(os.path.join(folder, "log"))
+    responses = []
+    for start in log.read("pushes")["time"]:
+        lateral = log.read("steps", start, start + window)["velocity"][:, 1]
+        if len(lateral) >= 0.9 * window / dt:
+            responses.append(lateral[:round(window / dt)])
+    return responses
+
+
+def write(out: str, name: str, summary: dict, runs: dict, settings: list[Setting]) -> None:
+    """``NAME.csv``, ``NAME.json`` and ``NAME.png`` under ``out``."""
+    rows = summary["rows"]
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    with open(os.path.join(out, f"{name}.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(os.path.join(out, f"{name}.json"), "w") as f:
+        json.dump({**summary, "runs": runs}, f, indent=1)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    labels = [r["setting"] for r in rows]
+    if name == "periodic":
+        figure, (axis, costs) = plt.subplots(1, 2, figsize=(10, 3.4))
+        for setting in settings:
+            window = min(1.5, summary["protocol"]["push_interval"])
+            curves = [lateral_responses(run_folder(out, name, setting, m["swing_phase"]),
+                                        window) for m in runs[setting.label]]
+            curves = [c for run_curves in curves for c in run_curves]
+            if curves:
+                shortest = min(len(c) for c in curves)
+                curves = np.stack([c[:shortest] for c in curves])
+                t = np.arange(curves.shape[1]) * 0.001
+                mean, spread = curves.mean(0), curves.std(0)
+                axis.plot(t, mean, label=f"{setting.label} ({len(curves)} pushes)")
+                axis.fill_between(t, mean - spread, mean + spread, alpha=0.2)
+        axis.set_xlabel("time after the push [s]")
+        axis.set_ylabel("lateral velocity [m/s] (mean ± std)")
+        if axis.lines:
+            axis.legend(fontsize=8)
+    else:
+        figure, costs = plt.subplots(figsize=(6, 3.4))
+    values = [r["mean_tracking_cost"] or 0.0 for r in rows]
+    costs.bar(labels, values, yerr=[r["tracking_cost_std"] or 0.0 for r in rows])
+    costs.set_ylabel("mean MPC tracking cost P̃")
+    costs.tick_params(axis="x", rotation=45)
+    for i, r in enumerate(rows):
+        if r["mean_recovery_s"] is not None:
+            costs.annotate(f"{r['mean_recovery_s']:.2f} s", (i, values[i]), ha="center",
+                           va="bottom", fontsize=7)
+    costs.set_title(f"{name}: tracking cost (recovery time on top)", fontsize=9)
+    figure.tight_layout()
+    figure.savefig(os.path.join(out, f"{name}.png"), dpi=110)
+    plt.close(figure)
+
+
+def main(args) -> int:
+    networks = {"vf": args.value_function, "ap": args.policy}
+    summary = run(args.name, args.out, quick=args.quick, jobs=args.jobs, networks=networks,
+                  overrides=tuple(args.set or ()))
+    print(f"{'setting':<14} {'runs':>4} {'falls':>5} {'pushes':>6} {'recov':>5} "
+          f"{'recovery s':>10} {'peak v_y':>8} {'P̃':>8} {'± std':>6} {'predicted':>9} "
+          f"{'plan ms':>8}")
+    def show(value, fmt):
+        return format(value, fmt) if value is not None else "-"
+
+    for r in summary["rows"]:
+        print(f"{r['setting']:<14} {r['runs']:>4} {r['falls']:>5} {r['pushes']:>6} "
+              f"{r['recovered']:>5} {show(r['mean_recovery_s'], '>10.3f')} "
+              f"{show(r['mean_peak_lateral_velocity'], '>8.3f')} "
+              f"{show(r['mean_tracking_cost'], '>8.3f')} {show(r['tracking_cost_std'], '>6.2f')} "
+              f"{show(r['mean_predicted_cost'], '>9.3f')} {show(r['plan_ms_median'], '>8.1f')}")
+    for suffix in ("csv", "json", "png"):
+        print(f"wrote {os.path.join(args.out, f'{args.name}.{suffix}')}")
+    return 1 if summary["failed"] else 0

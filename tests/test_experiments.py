@@ -1,0 +1,42 @@
+"""The experiments' runner on a shrunken protocol: one push per setting, runs resumed."""
+
+import csv
+import os
+
+from mcts_gait import experiments
+
+TINY = experiments.Protocol(pushes_per_phase=1, swing_phases=(0.0,), push_interval=1.2,
+                            settle_time=0.3)
+
+
+def test_periodic_writes_its_table_and_figure_and_resumes(tmp_path, capsys):
+    out = str(tmp_path)
+    summary = experiments.run("periodic", out, quick=True, jobs=2, protocol=TINY)
+    assert summary["failed"] == []
+    rows = {r["setting"]: r for r in summary["rows"]}
+    assert set(rows) == {"mcts", "trot-1.4hz", "trot-2hz"}
+    for row in rows.values():
+        assert row["runs"] == 1 and row["pushes"] == 1
+        assert row["mean_tracking_cost"] > 0 and row["mean_peak_lateral_velocity"] > 0.1
+    assert rows["trot-2hz"]["falls"] == 0 and rows["trot-2hz"]["recovered"] == 1
+    assert rows["mcts"]["mean_predicted_cost"] is not None
+    assert rows["trot-2hz"]["mean_predicted_cost"] is None              # no planner
+    with open(os.path.join(out, "periodic.csv")) as f:
+        assert [r["setting"] for r in csv.DictReader(f)] == ["mcts", "trot-1.4hz", "trot-2hz"]
+    assert os.path.getsize(os.path.join(out, "periodic.png")) > 10_000
+    curves = experiments.lateral_responses(
+        experiments.run_folder(out, "periodic", experiments.periodic(True, {})[1], 0.0),
+        window=0.5)
+    assert len(curves) == 1 and curves[0].shape == (500,)
+    assert abs(curves[0]).max() > 0.1                                  # the push shows
+    capsys.readouterr()
+    again = experiments.run("periodic", out, quick=True, protocol=TINY)
+    assert "3 of 3 runs already done" in capsys.readouterr().out
+    assert again["rows"] == summary["rows"]
+
+
+def test_every_experiment_has_quick_settings():
+    for name, settings in experiments.EXPERIMENTS.items():
+        quick, full = settings(True, {}), settings(False, {})
+        assert 1 <= len(quick) <= len(full), name
+        assert len({s.label for s in full}) == len(full), name
