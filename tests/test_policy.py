@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from mcts_jax import contact, policy, search
 from tests.test_planner import CONFIG, SETUP, roots
@@ -48,13 +47,17 @@ def test_a_bad_root_fails_and_holds_the_current_contact():
 
 
 def test_the_control_loop_runs_an_action_policy_checkpoint(tmp_path):
+    """``mcts-gait run --planner ap`` (its own process) with an untrained AP checkpoint: a plan
+    every 80 ms, none failed; the same checkpoint given as a value function is refused."""
+    import json
+    import subprocess
+    import sys
+
     from flax import nnx
 
     from mcts_jax import value
-    from sim import loop
-    from sim.config import load_run_config
     from train.model import PolicyNetwork
-    from train.train import CheckpointError, save
+    from train.train import save
 
     depth = search.PlannerConfig().depth
     network = PolicyNetwork(value.feature_size(depth), hidden=32, layers=1, dropout=0.0,
@@ -62,15 +65,17 @@ def test_the_control_loop_runs_an_action_policy_checkpoint(tmp_path):
     save(str(tmp_path / "ap"), 0, network, None, {
         "architecture": {"model": "ap", "features": value.feature_size(depth), "hidden": 32,
                          "layers": 1, "dropout": 0.0}, "depth_limit": depth})
-    config = load_run_config(overrides=[
-        "sim.gait=policy", f"sim.policy={tmp_path / 'ap'}", "sim.realtime=true",
-        "sim.settle_time=0.3", "sim.duration=1.3", "sim.push.force=0"])
-    simulation = loop.Simulation(config)
-    simulation.warm_up()
-    plans = simulation.run(str(tmp_path / "log")).read("plans")
-    assert len(plans["time"]) == 13                                    # 1 s at 12.5 Hz
-    assert not plans["fallback"].any()
-    assert np.all(plans["status"] == search.Status.CONVERGED)
-    wrong = load_run_config(overrides=["sim.gait=mcts", f"sim.value_function={tmp_path / 'ap'}"])
-    with pytest.raises(CheckpointError, match="holds an action policy"):
-        loop.Simulation(wrong)
+    command = [sys.executable, "-m", "mcts_gait.cli", "run", "--no-progress", "--out",
+               str(tmp_path / "run"), "--duration", "1.3", "--set", "sim.settle_time=0.3",
+               "--set", "sim.push.force=0"]
+    done = subprocess.run(command + ["--planner", "ap", "--checkpoint", str(tmp_path / "ap")],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    with open(tmp_path / "run" / "metrics.json") as f:
+        metrics = json.load(f)
+    assert metrics["gait"] == "policy" and metrics["realtime"]
+    assert metrics["plans"] == 13 and metrics["fallbacks"] == 0          # 1 s at 12.5 Hz
+    wrong = subprocess.run(command + ["--planner", "hybrid", "--checkpoint",
+                                      str(tmp_path / "ap")], capture_output=True, text=True,
+                           timeout=600)
+    assert wrong.returncode == 2 and "holds an action policy" in wrong.stderr
