@@ -148,7 +148,9 @@ def _start_run(tmp_path, *extra):
     process = subprocess.Popen(
         [sys.executable, "-u", "-m", "mcts_gait.cli", "run", "--planner", "trot",
          "--out", str(out), "--no-progress", "--set", "sim.push.force=0", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        # A shell's background job ignores SIGINT, and its children would inherit that.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return process, out
 
 
