@@ -248,7 +248,7 @@ def test_bad_config_and_bad_model_are_clear_errors(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"unknown key 'sim.durration'; did you mean "
                                           r"'sim.duration'"):
         load_run_config(path)
-    with pytest.raises(ConfigError, match="sim.gait must be 'mcts' or 'trot'"):
+    with pytest.raises(ConfigError, match="sim.gait must be 'mcts', 'policy' or 'trot'"):
         load_run_config(overrides=["sim.gait=walk"])
     with pytest.raises(ConfigError, match="must look like section.key=value"):
         load_run_config(overrides=["sim.duration"])
