@@ -19,7 +19,7 @@ NUM_CONTACTS = 2**NUM_LEGS
 # CONTACTS[k] is the contact of index k: leg i is in stance iff bit i of k is set.
 CONTACTS = np.array([[(k >> leg) & 1 for leg in range(NUM_LEGS)] for k in range(NUM_CONTACTS)],
                     dtype=bool)
-_TIME_TOLERANCE = 1e-6
+_TIME_TOLERANCE = 1e-4      # s: timers summed from 1 ms physics steps in float32 drift by ~1e-6
 
 
 @dataclasses.dataclass(frozen=True)

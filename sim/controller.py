@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcts_jax.contact import ContactState
+from mcts_jax.contact import ContactState, advance
 from mpc_jax import admm, condensed, footholds, reference, srb
 from mpc_jax.mpc import MPCSetup, solve_mpc
 
@@ -137,6 +137,18 @@ def init_state(setup: MPCSetup, contact: jax.Array | None = None) -> ControllerS
         liftoff_time=jnp.zeros(4), forces=jnp.tile(jnp.array([0.0, 0.0, weight]), (4, 1)),
         warm_x=jnp.zeros(n), warm_y=jnp.zeros(m), mpc_cost=jnp.zeros(()),
         mpc_status=jnp.zeros((), jnp.int32))
+
+
+def phase_now(state: ControllerState, dt: float) -> ContactState:
+    """The executed contact state at the start of this physics step, the planner's root timers.
+
+    ``state.phase`` was last advanced at the previous step (``update_phase`` runs after the plan
+    in both loops), so each leg's current phase has lasted ``dt`` [s] longer than it says. With
+    the stale timers a swing that began on a tree step reads 0.239 s at 0.24 s and may not touch
+    down before the next tree step: every swing and stance of the closed loop came out one tree
+    step longer than the timing rules ask (0.32 s swings, never the 0.24 s minimum).
+    """
+    return advance(state.phase, state.phase.contact, dt)
 
 
 def update_phase(state: ControllerState, gait: Gait, measurement: Measurement,

@@ -6,7 +6,7 @@ A run writes a folder (``runs/latest/log``) of *streams*, each a sequence of chu
 a run that dies loses at most that much; one that ends or is interrupted flushes everything.
 Memory: one chunk buffer per stream (10,000 physics steps ≈ 0.6 MB), whatever the run's length.
 
-Streams (schema version 1; times are simulated seconds):
+Streams (schema version 2; times are simulated seconds):
 - ``steps`` (one record per physics step): time, com [3], velocity [3] (CoM, world), euler [3],
   contact [4] (executed plan), touching [4] (feet touching in the physics), command [3] (forward,
   lateral, yaw rate), pushing (a push is applied).
@@ -14,6 +14,11 @@ Streams (schema version 1; times are simulated seconds):
   (``mpc_jax.admm.Status``), finite (forces and torques finite).
 - ``plans`` (one per plan): time, seconds (wall), expansions, status (``mcts_jax.search.Status``),
   fallback (replaced by the last valid plan or a trot), finite (cost finite).
+- ``roots`` (one per plan, the planner's input): time, state [12] (SRB), feet [4, 3] (world),
+  contact [4], swing_time [4], stance_time [4] (the executed contact state and timers), command
+  [3] (forward, lateral, yaw rate) and height (the commanded CoM height over the world origin,
+  ground included): enough to rebuild the root (``roots_from_log``) and re-plan from it offline.
+  Version-1 logs have no ``roots``; they read as empty.
 - ``pushes`` (one per push): time (start).
 - ``health`` (one per simulated second): time, rss_mb (resident memory now), max_rss_mb.
 """
@@ -29,7 +34,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 FLUSH_SECONDS = 10.0
 
 STREAMS: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
@@ -42,6 +48,10 @@ STREAMS: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
     "plans": {"time": ((), np.float64), "seconds": ((), np.float32),
               "expansions": ((), np.int32), "status": ((), np.int8), "fallback": ((), bool),
               "finite": ((), bool), "predicted_cost": ((), np.float32)},
+    "roots": {"time": ((), np.float64), "state": ((12,), np.float32),
+              "feet": ((4, 3), np.float32), "contact": ((4,), bool),
+              "swing_time": ((4,), np.float32), "stance_time": ((4,), np.float32),
+              "command": ((3,), np.float32), "height": ((), np.float32)},
     "pushes": {"time": ((), np.float64)},
     "health": {"time": ((), np.float64), "rss_mb": ((), np.float32),
                "max_rss_mb": ((), np.float32)},
@@ -140,7 +150,7 @@ class LogWriter:
         self.streams["steps"].append(values)
 
     def event(self, stream: str, **values) -> None:
-        """One record of the ``mpc``, ``plans`` or ``pushes`` stream."""
+        """One record of an event stream (``mpc``, ``plans``, ``roots``, ``pushes``)."""
         self.streams[stream].append(values)
 
     def flush(self) -> None:
@@ -173,9 +183,9 @@ class LogReader:
         except (OSError, ValueError) as err:
             raise LogError(f"{path} is damaged: {err}") from err
         version = self.summary.get("schema_version")
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_VERSIONS:
             raise LogError(f"{folder}: log schema version {version}, this reader reads "
-                           f"{SCHEMA_VERSION}")
+                           f"{', '.join(map(str, READABLE_VERSIONS))}")
         self.folder = folder
         self._index: dict[str, list] = {}
 

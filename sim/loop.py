@@ -165,6 +165,12 @@ class Simulation:
                     gait = controller.trot(now, cfg.trot_frequency, cfg.trot_duty,
                                            self.setup.mpc.dt)
                 if walking and cfg.gait != "trot" and schedule.due(step, cfg.plan_every):
+                    phase = controller.phase_now(state, cfg.timestep)
+                    writer.event("roots", time=now, state=measurement.state,
+                                 feet=measurement.feet, contact=phase.contact,
+                                 swing_time=phase.swing_time, stance_time=phase.stance_time,
+                                 command=command_values,
+                                 height=float(command.height + measurement.ground))
                     key, sub = jax.random.split(key)
                     gait, plan_gait, failed, seconds, result = self._replan(
                         sub, state, measurement, command, plan_gait, now)
@@ -216,7 +222,7 @@ class Simulation:
         result)."""
         cfg, planner = self.config.sim, self.config.planner
         root = self._committed(search.Root(self._problem(state, measurement, command),
-                                           state.phase))
+                                           controller.phase_now(state, cfg.timestep)))
         key = self._committed(key)
         start = time.perf_counter()
         if self.policy_fn is not None:
@@ -259,8 +265,9 @@ class Simulation:
             key = self._committed(jax.random.key(0))
             self._replan(key, state, measurement, command, None, 0.0)
             if self.config.sim.realtime and self.config.sim.gait == "mcts":
-                root = self._committed(search.Root(self._problem(state, measurement, command),
-                                                   state.phase))
+                root = self._committed(search.Root(
+                    self._problem(state, measurement, command),
+                    controller.phase_now(state, self.config.sim.timestep)))
                 for share in (0.0, 1.0):         # both evaluators of a hybrid search compile
                     search.plan_with_budget(key, root, self.network_params,
                                             config=self.config.planner, setup=self.setup,

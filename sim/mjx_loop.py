@@ -336,7 +336,8 @@ class BatchSimulation:
         command = self._command(state.params, walking)
         body = randomize.rigid_body(state.params, self.setup.robot)
         root = search.Root(controller.mpc_problem(state.control, measurement, command,
-                                                  self.setup, body), state.control.phase)
+                                                  self.setup, body),
+                           controller.phase_now(state.control, self.episode.timestep))
         key, sub = jax.random.split(state.key)
         result = search.plan(sub, root, config=self.planner, setup=self.setup)
         planned = walking & (result.status != search.Status.FAILED) & jnp.isfinite(result.cost)
