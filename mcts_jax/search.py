@@ -62,7 +62,10 @@ class PlannerConfig:
       max_expansions: expansion cap.
       timing: minimum swing/stance times and optional extra rules.
       swing_weight: λ of the swing-time cost [cost per second].
-      reference_swing_time: T_sw_r [s].
+      reference_swing_time: T_sw_r [s]. The paper gives no value; 0.24 s, the minimum swing
+        time, so that the term only charges swings longer than the shortest allowed one: in the
+        closed loop the 0.24 s swings track best (a 0.32 s reference made every gait a slow
+        0.32 s trot; see the README's planner-quality notes).
       value_mix: α of P_n = α·P̄_n + (1 − α)·P̄_vf.
       rollout_max_iter: iteration cap of the rollouts' QP solves (the slowest of a batch decide
         how long it runs; a capped rollout keeps its approximate cost and its status).
@@ -93,7 +96,7 @@ class PlannerConfig:
     max_expansions: int = 256
     timing: contact.TimingRules = contact.TimingRules()
     swing_weight: float = 20.0
-    reference_swing_time: float = 0.32
+    reference_swing_time: float = 0.24
     value_mix: float = 0.75
     rollout_max_iter: int = 50
     child_buckets: tuple[int, ...] = (4, 8, 16)

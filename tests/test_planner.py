@@ -14,7 +14,9 @@ from mpc_jax.condensed import MPCConfig
 from mpc_jax.mpc import MPCSetup
 
 SETUP = MPCSetup(mpc=MPCConfig(horizon=6))                  # 0.24 s: tree depth 3 at 0.08 s
-CONFIG = search.PlannerConfig(horizon=0.24, rollouts=8, capacity=40, max_expansions=100)
+# T_sw_r 0.32 s: the setting the evaluators' reference trees (tests/data) were recorded with.
+CONFIG = search.PlannerConfig(horizon=0.24, rollouts=8, capacity=40, max_expansions=100,
+                              reference_swing_time=0.32)
 
 
 def roots(count, seed=0):
@@ -256,3 +258,19 @@ def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_obje
             continue                                                 # walking 0.12, 0.20
         row = bench_objective.compare(root, config, setup, seed)
         assert row["plan_over_best_trot"] <= 1.02, (name, row)
+
+
+def test_the_default_objective_prefers_the_swings_that_track_best_in_closed_loop():
+    """Root cause found in the planner-quality study: with T_sw_r 0.32 s the swing-time term
+    made the 0.32 s swings cheapest although P̃ (and the closed loop) prefer 0.24 s ones. Under
+    the default objective the best trot-like schedule with 0.24 s swings must beat the best with
+    0.32 s swings from mid-trot roots, as P̃ alone does."""
+    from mcts_gait import bench_objective
+    setup, config = MPCSetup(), search.PlannerConfig()
+    default = f"{config.reference_swing_time:.2f}"
+    for name, root in bench_objective.roots(setup)[1:3]:                 # walking 0.12, 0.20
+        classes = bench_objective.swing_classes(root, config, setup,
+                                                (0.32, config.reference_swing_time))
+        assert classes["tracking"]["0.24"] < classes["tracking"]["0.32"], name
+        assert classes["objective"][default]["0.24"] < classes["objective"][default]["0.32"], name
+        assert classes["objective"]["0.32"]["0.32"] < classes["objective"]["0.32"]["0.24"], name

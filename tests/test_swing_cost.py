@@ -55,3 +55,16 @@ def test_a_swing_begun_before_the_root_counts_from_its_liftoff():
     # Two legs: FR lands at 0.28 s (0.8) and FL swings 0.24 s (1.6), summed.
     both = _sequence(fr_up, FL_UP, FL_UP, FL_UP, ALL, ALL)
     assert _cost(both, root) == pytest.approx(2.4, abs=1e-5)
+
+
+def test_completed_swings_counts_only_swings_begun_and_ended_inside_the_sequence():
+    from mcts_gait.bench_objective import completed_swings
+
+    # FL lifts at step 0 and lands at 3 (0.24 s); FR, in swing at the root, lands at step 1 (its
+    # swing began before the root: not counted); RL lifts at 4 and is still up at the end.
+    root = contact.ContactState.create((True, False, True, True), swing_time=[0, 0.2, 0, 0],
+                                       stance_time=[0.3, 0, 0.3, 0.3])
+    fl_up = (False, False, True, True)
+    sequence = _sequence(fl_up, FL_UP, FL_UP, ALL, (True, True, False, True),
+                         (True, True, False, True))
+    assert completed_swings(np.asarray(sequence), root, DT) == [pytest.approx(0.24)]
