@@ -8,9 +8,11 @@ without comparing accumulated floating-point clocks.
 A run stands for ``settle`` steps, then walks. The MPC solves every ``mpc_every`` steps and the
 planner replans every ``plan_every`` steps, counted from the start. Pushes: once ``interval``
 steps have passed (after settling, then after the last push), the next push starts at the first
-step at which a swinging foot has covered ``swing_phase`` of its swing, and lasts ``duration``
-steps. A robot has fallen when its CoM is lower than ``fall_height`` above the ground or its roll
-or pitch exceeds 1 rad (or its state is not finite).
+step at which a swinging foot *reaches* ``swing_phase`` of its swing (covered it now, had not at
+the previous step: a foot already past that phase when the interval ends does not count, or a
+gait that always has a foot in swing would be pushed at whatever phase that foot is in), and
+lasts ``duration`` steps. A robot has fallen when its CoM is lower than ``fall_height`` above the
+ground or its roll or pitch exceeds 1 rad (or its state is not finite).
 """
 
 from __future__ import annotations
@@ -57,10 +59,12 @@ class Schedule(NamedTuple):
     Attributes:
       next_push: [] int32 first step at which the next push may start.
       push_end: [] int32 step at which the current (or last) push ends.
+      swing_fraction: [4] each foot's swing fraction at the previous step (−1: stance).
     """
 
     next_push: jax.Array
     push_end: jax.Array
+    swing_fraction: jax.Array
 
 
 def steps(seconds, timestep: float) -> jax.Array:
@@ -71,7 +75,8 @@ def steps(seconds, timestep: float) -> jax.Array:
 def init_schedule(settle: jax.Array, push: Push) -> Schedule:
     """The schedule of a run that starts now and settles for ``settle`` steps."""
     settle = jnp.asarray(settle, jnp.int32)
-    return Schedule(settle + push.interval, jnp.zeros_like(settle))
+    return Schedule(settle + push.interval, jnp.zeros_like(settle),
+                    jnp.full(settle.shape + (4,), -1.0, jnp.float32))
 
 
 def walking(step, settle):
@@ -100,9 +105,11 @@ def push_update(schedule: Schedule, step: jax.Array, is_walking: jax.Array,
     """
     enabled = jnp.any(push.force != 0)
     ready = enabled & is_walking & (step >= schedule.next_push) & (step >= schedule.push_end)
-    started = ready & jnp.any(swing_fraction >= push.swing_phase)
+    reached = (swing_fraction >= push.swing_phase) & (schedule.swing_fraction < push.swing_phase)
+    started = ready & jnp.any(reached)
     schedule = Schedule(jnp.where(started, step + push.interval, schedule.next_push),
-                        jnp.where(started, step + push.duration, schedule.push_end))
+                        jnp.where(started, step + push.duration, schedule.push_end),
+                        swing_fraction.astype(jnp.float32))
     return schedule, started, step < schedule.push_end
 
 

@@ -88,6 +88,40 @@ def test_mcts_walks_forward_and_is_reproducible(mcts_simulation, tmp_path):
     np.testing.assert_array_equal(again.com, log.com)
 
 
+def test_planner_roots_hold_the_executed_phase_timers(mcts_simulation, tmp_path):
+    """Each logged root's timers are the time since that leg's executed contact last changed
+    (read off the steps stream), so a swing begun on a tree step reads 0.24 s, not 0.239 s, when
+    it may touch down; the executed swings respect the minimum swing time."""
+    from mcts_gait import bench_objective
+
+    run_log = mcts_simulation.run(str(tmp_path / "run"))
+    log, roots = steps(run_log), run_log.read("roots")
+    assert len(roots["time"]) == 25
+    for i, now in enumerate(roots["time"]):
+        before = log.time < now - 1e-9
+        for leg in range(4):
+            contact = log.contact[before, leg]
+            changes = np.flatnonzero(contact[1:] != contact[:-1])
+            assert roots["contact"][i, leg] == contact[-1]
+            if not len(changes):
+                continue                  # the stance since the start: no phase change to time
+            began = log.time[before][changes[-1] + 1]
+            timer = roots["stance_time" if contact[-1] else "swing_time"][i, leg]
+            assert abs(timer - (now - began)) < 1e-4, (now, leg, timer, now - began)
+    walking = log.contact[log.time >= 0.3]
+    for leg in range(4):
+        edges = np.flatnonzero(np.diff(walking[:, leg].astype(int)))
+        swings = [b - a for a, b in zip(edges[:-1], edges[1:], strict=True)
+                  if not walking[a + 1, leg]]
+        assert swings and min(swings) >= 240 - 1                        # physics steps of 1 ms
+    rebuilt = bench_objective.logged_roots(str(tmp_path / "run"), mcts_simulation.setup)
+    assert len(rebuilt) == 25
+    np.testing.assert_allclose(rebuilt[3][1].problem.state, roots["state"][3])
+    reference = np.asarray(rebuilt[3][1].problem.reference)        # the commanded walk
+    np.testing.assert_allclose(np.linalg.norm(reference[:, 3:5], axis=1), FORWARD, rtol=1e-5)
+    np.testing.assert_allclose(reference[:, 2], roots["height"][3], rtol=1e-6)
+
+
 def test_controller_under_vmap_matches_one_robot_at_a_time(trot_run):
     simulation, _ = trot_run
     setup, cfg = simulation.setup, simulation.config.controller
@@ -290,3 +324,33 @@ def test_run_memory_does_not_grow_with_its_length_and_the_log_does_on_disk(trot_
         sizes.append(sum(os.path.getsize(p) for p in folder.iterdir()))
     assert sizes[1] > 2.0 * sizes[0]                  # the log grows with the run, on disk …
     assert peaks[1] - peaks[0] < 0.25 * peaks[0]      # … and the run's heap does not
+
+
+def test_a_push_starts_when_a_swinging_foot_reaches_the_phase_not_past_it():
+    """Hand-worked push trigger (steps of 1 ms, pushes every 100 steps after a 10-step settle,
+    50 % of the swing): a foot already at 70 % when the interval ends does not trigger it; the
+    push starts at the first step a foot reaches 50 %, and a new swing (fraction 0 after −1)
+    triggers a 0 % push."""
+    from sim import schedule
+
+    half = schedule.Push.create(150.0, 0.005, 0.1, 0.5, 0.001)
+    timing = schedule.init_schedule(10, half)
+    fractions = {109: [0.69, -1, -1, 0.69], 110: [0.7, -1, -1, 0.7], 111: [0.71, -1, -1, 0.71],
+                 112: [-1, 0.0, 0.0, -1], 113: [-1, 0.49, 0.49, -1], 114: [-1, 0.5, 0.5, -1],
+                 115: [-1, 0.51, 0.51, -1]}
+    starts = []
+    for step, fraction in fractions.items():
+        timing, started, pushing = schedule.push_update(
+            timing, jnp.asarray(step), jnp.asarray(True), jnp.asarray(fraction), half)
+        starts.append(bool(started))
+    assert starts == [False, False, False, False, False, True, False]
+    assert bool(pushing) and int(timing.push_end) == 114 + 5 and int(timing.next_push) == 214
+    zero = schedule.Push.create(150.0, 0.005, 0.1, 0.0, 0.001)
+    timing = schedule.init_schedule(10, zero)
+    started = []
+    for step, fraction in ((109, [0.69, -1, -1, 0.69]), (110, [0.7, -1, -1, 0.7]),
+                           (111, [-1, 0.0, 0.0, -1])):
+        timing, now, _ = schedule.push_update(timing, jnp.asarray(step), jnp.asarray(True),
+                                              jnp.asarray(fraction), zero)
+        started.append(bool(now))
+    assert started == [False, False, True]
