@@ -117,6 +117,15 @@ def _parser() -> argparse.ArgumentParser:
                            help="M of the planners compared (default: 120 5)")
     objective.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
                            help="planner setting, e.g. planner.timing.max_swing_legs=2")
+    objective.add_argument("--log", metavar="RUN",
+                           help="roots from a closed-loop run's log (mcts-gait run --out RUN) "
+                                "instead of the built-in mid-trot roots")
+    objective.add_argument("--every", type=_positive_int, default=1,
+                           help="with --log: every K-th root")
+    objective.add_argument("--limit", type=_positive_int, help="with --log: at most N roots")
+    objective.add_argument("--swing-references", type=float, nargs="+", default=[0.24, 0.32],
+                           metavar="S", help="reference swing times the trot-like schedules "
+                                             "are also scored with (default: 0.24 0.32)")
     every = which.add_parser("all", help="every benchmark in one process (for a GPU call)")
     _device_argument(every)
     every.add_argument("--out", default=os.path.join("out", "bench"),
@@ -206,6 +215,13 @@ def _parser() -> argparse.ArgumentParser:
                             help="action-policy checkpoint (adds the AP to 'learned')")
     experiment.add_argument("--set", action="append", metavar="KEY=VALUE",
                             help="config override passed to every run")
+    experiment.add_argument("--pushes", type=_positive_int, metavar="N",
+                            help="pushes per swing phase (default: the paper's 10; --quick: 1)")
+    experiment.add_argument("--settings", nargs="+", metavar="LABEL",
+                            help="run only these settings (e.g. mcts trot-2hz; the others' "
+                                 "finished runs still enter the results): one experiment "
+                                 "split over machines or devices")
+    _device_argument(experiment)
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
@@ -469,7 +485,10 @@ def _dispatch(args) -> int:
         if args.command == "experiment":
             from mcts_gait import experiments
             check_output_folder(args.out)
-            return experiments.main(args)
+            try:
+                return experiments.main(args)
+            except ValueError as err:           # an unknown --settings label
+                raise UsageError(str(err)) from None
         if args.command == "run":
             from mcts_gait import run
             from sim.config import load_run_config
@@ -511,7 +530,11 @@ def _dispatch(args) -> int:
                 bench_all.main(args)
             elif args.benchmark == "objective":
                 from mcts_gait import bench_objective
-                bench_objective.main(args)
+                from sim.log import LogError
+                try:
+                    bench_objective.main(args)
+                except LogError as err:
+                    raise UsageError(str(err)) from None
             else:
                 from mcts_gait import bench_planner
                 bench_planner.main(args)

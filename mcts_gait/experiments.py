@@ -156,22 +156,36 @@ def run_folder(out: str, name: str, setting: Setting, phase: float) -> str:
 
 def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
         networks: dict | None = None, protocol: Protocol | None = None,
-        overrides: tuple[str, ...] = ()) -> dict:
-    """Runs (or continues) experiment ``name``; returns its summary (also written to disk)."""
+        overrides: tuple[str, ...] = (), only: tuple[str, ...] | None = None,
+        device: str | None = None) -> dict:
+    """Runs (or continues) experiment ``name``; returns its summary (also written to disk).
+
+    ``only``: run just the settings of these labels (ValueError names the labels if one is
+    unknown); the summary still holds every setting's finished runs. ``device``: each run's
+    JAX platform ('cpu', 'gpu'; default: JAX's choice).
+    """
     protocol = protocol or (QUICK if quick else PAPER)
     settings = EXPERIMENTS[name](quick, networks or {})
+    labels = [setting.label for setting in settings]
+    unknown = sorted(set(only or ()) - set(labels))
+    if unknown:
+        raise ValueError(f"experiment {name} has no setting {', '.join(unknown)}; its settings: "
+                         f"{', '.join(labels)}")
     commands = []
     for setting in settings:
+        if only and setting.label not in only:
+            continue
         for phase in protocol.swing_phases:
             folder = run_folder(out, name, setting, phase)
             if os.path.isfile(os.path.join(folder, "metrics.json")):
                 continue
             items = [*protocol.overrides(phase), *setting.overrides, *overrides]
             commands.append((f"{setting.label} phase {phase:g}", run_command(
-                folder, setting.planner, items, protocol.duration, setting.checkpoint),
-                folder))
-    total = len(settings) * len(protocol.swing_phases)
-    print(f"experiment {name}: {len(settings)} settings × {len(protocol.swing_phases)} swing "
+                folder, setting.planner, items, protocol.duration, setting.checkpoint,
+                device=device), folder))
+    chosen = len(only) if only else len(settings)
+    total = chosen * len(protocol.swing_phases)
+    print(f"experiment {name}: {chosen} settings × {len(protocol.swing_phases)} swing "
           f"phases, {protocol.pushes_per_phase} push(es) each; {total - len(commands)} of "
           f"{total} runs already done; {jobs} at a time → {os.path.join(out, name)}",
           flush=True)
@@ -188,7 +202,12 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
         rows.append(summarise(setting, metrics))
     summary = {"experiment": name, "quick": quick, "protocol": dataclasses.asdict(protocol),
                "rows": rows, "failed": failed}
-    write(out, name, summary, runs, settings)
+    if name == "periodic":
+        summary["responses"] = {
+            setting.label: mean_response(out, name, setting, runs[setting.label],
+                                         min(1.5, protocol.push_interval))
+            for setting in settings}
+    write(out, name, summary, runs)
     return summary
 
 
@@ -232,7 +251,22 @@ def lateral_responses(folder: str, window: float = 1.5,
     return responses
 
 
-def write(out: str, name: str, summary: dict, runs: dict, settings: list[Setting]) -> None:
+def mean_response(out: str, name: str, setting: Setting, metrics: list[dict], window: float,
+                  every: int = 10) -> dict | None:
+    """The lateral velocity after the push over all of a setting's pushes: time [s], mean and
+    std [m/s], every ``every``-th physics step; None if no push was recorded."""
+    curves = [c for m in metrics
+              for c in lateral_responses(run_folder(out, name, setting, m["swing_phase"]),
+                                         window)]
+    if not curves:
+        return None
+    shortest = min(len(c) for c in curves)
+    curves = np.stack([c[:shortest] for c in curves])[:, ::every]
+    return {"pushes": len(curves), "time": (np.arange(curves.shape[1]) * every * 0.001).tolist(),
+            "mean": curves.mean(0).tolist(), "std": curves.std(0).tolist()}
+
+
+def write(out: str, name: str, summary: dict, runs: dict) -> None:
     """``NAME.csv``, ``NAME.json`` and ``NAME.png`` under ``out``."""
     rows = summary["rows"]
     columns = list(dict.fromkeys(k for row in rows for k in row))
@@ -248,17 +282,10 @@ def write(out: str, name: str, summary: dict, runs: dict, settings: list[Setting
     labels = [r["setting"] for r in rows]
     if name == "periodic":
         figure, (axis, costs) = plt.subplots(1, 2, figsize=(10, 3.4))
-        for setting in settings:
-            window = min(1.5, summary["protocol"]["push_interval"])
-            curves = [lateral_responses(run_folder(out, name, setting, m["swing_phase"]),
-                                        window) for m in runs[setting.label]]
-            curves = [c for run_curves in curves for c in run_curves]
-            if curves:
-                shortest = min(len(c) for c in curves)
-                curves = np.stack([c[:shortest] for c in curves])
-                t = np.arange(curves.shape[1]) * 0.001
-                mean, spread = curves.mean(0), curves.std(0)
-                axis.plot(t, mean, label=f"{setting.label} ({len(curves)} pushes)")
+        for label, response in summary["responses"].items():
+            if response is not None:
+                t, mean, spread = (np.asarray(response[k]) for k in ("time", "mean", "std"))
+                axis.plot(t, mean, label=f"{label} ({response['pushes']} pushes)")
                 axis.fill_between(t, mean - spread, mean + spread, alpha=0.2)
         axis.set_xlabel("time after the push [s]")
         axis.set_ylabel("lateral velocity [m/s] (mean ± std)")
@@ -282,8 +309,13 @@ def write(out: str, name: str, summary: dict, runs: dict, settings: list[Setting
 
 def main(args) -> int:
     networks = {"vf": args.value_function, "ap": args.policy}
+    protocol = QUICK if args.quick else PAPER
+    if args.pushes:
+        protocol = dataclasses.replace(protocol, pushes_per_phase=args.pushes)
     summary = run(args.name, args.out, quick=args.quick, jobs=args.jobs, networks=networks,
-                  overrides=tuple(args.set or ()))
+                  protocol=protocol,
+                  overrides=tuple(args.set or ()),
+                  only=tuple(args.settings) if args.settings else None, device=args.device)
     print(f"{'setting':<14} {'runs':>4} {'falls':>5} {'pushes':>6} {'recov':>5} "
           f"{'recovery s':>10} {'peak v_y':>8} {'P̃':>8} {'± std':>6} {'predicted':>9} "
           f"{'plan ms':>8}")

@@ -11,10 +11,13 @@ from collections.abc import Sequence
 
 def run_command(out: str, planner: str | None, overrides: Sequence[str],
                 duration: float | None = None, checkpoint: str | None = None,
-                seed: int = 0) -> list[str]:
-    """The ``mcts-gait run`` command line of one run writing into ``out``."""
+                seed: int = 0, device: str | None = None) -> list[str]:
+    """The ``mcts-gait run`` command line of one run writing into ``out`` (on JAX's default
+    device unless ``device``, 'cpu' or 'gpu', is given)."""
     command = [sys.executable, "-m", "mcts_gait.cli", "run", "--out", out, "--no-progress",
                "--seed", str(seed)]
+    if device is not None:
+        command += ["--device", device]
     if planner is not None:
         command += ["--planner", planner]
     if checkpoint is not None:
