@@ -205,7 +205,7 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
     if name == "periodic":
         summary["responses"] = {
             setting.label: mean_response(out, name, setting, runs[setting.label],
-                                         min(1.5, protocol.push_interval))
+                                         min(1.5, 0.75 * protocol.push_interval))
             for setting in settings}
     write(out, name, summary, runs)
     return summary

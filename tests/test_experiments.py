@@ -29,8 +29,8 @@ def test_periodic_writes_its_table_and_figure_and_resumes(tmp_path, capsys):
         window=0.5)
     assert len(curves) == 1 and curves[0].shape == (500,)
     assert abs(curves[0]).max() > 0.1                                  # the push shows
-    response = summary["responses"]["trot-1.4hz"]                      # every 10 ms, 1.2 s
-    assert response["pushes"] == 1 and len(response["mean"]) == 120
+    response = summary["responses"]["trot-1.4hz"]           # every 10 ms, ≥ 90 % of 0.9 s
+    assert response["pushes"] == 1 and 81 <= len(response["mean"]) <= 90
     assert response["mean"][:50:10] == [float(v) for v in curves[0][:500:100]]
     assert max(response["std"]) == 0.0                                 # one push: no spread
     capsys.readouterr()
