@@ -267,7 +267,8 @@ def mean_response(out: str, name: str, setting: Setting, metrics: list[dict], wi
 
 
 def write(out: str, name: str, summary: dict, runs: dict) -> None:
-    """``NAME.csv``, ``NAME.json`` and ``NAME.png`` under ``out``."""
+    """``NAME.csv``, ``NAME.json`` and ``NAME.png`` (``mcts_gait.paper.figure``: ours with the
+    paper's numbers marked) under ``out``."""
     rows = summary["rows"]
     columns = list(dict.fromkeys(k for row in rows for k in row))
     with open(os.path.join(out, f"{name}.csv"), "w", newline="") as f:
@@ -279,30 +280,9 @@ def write(out: str, name: str, summary: dict, runs: dict) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    labels = [r["setting"] for r in rows]
-    if name == "periodic":
-        figure, (axis, costs) = plt.subplots(1, 2, figsize=(10, 3.4))
-        for label, response in summary["responses"].items():
-            if response is not None:
-                t, mean, spread = (np.asarray(response[k]) for k in ("time", "mean", "std"))
-                axis.plot(t, mean, label=f"{label} ({response['pushes']} pushes)")
-                axis.fill_between(t, mean - spread, mean + spread, alpha=0.2)
-        axis.set_xlabel("time after the push [s]")
-        axis.set_ylabel("lateral velocity [m/s] (mean ± std)")
-        if axis.lines:
-            axis.legend(fontsize=8)
-    else:
-        figure, costs = plt.subplots(figsize=(6, 3.4))
-    values = [r["mean_tracking_cost"] or 0.0 for r in rows]
-    costs.bar(labels, values, yerr=[r["tracking_cost_std"] or 0.0 for r in rows])
-    costs.set_ylabel("mean MPC tracking cost P̃")
-    costs.tick_params(axis="x", rotation=45)
-    for i, r in enumerate(rows):
-        if r["mean_recovery_s"] is not None:
-            costs.annotate(f"{r['mean_recovery_s']:.2f} s", (i, values[i]), ha="center",
-                           va="bottom", fontsize=7)
-    costs.set_title(f"{name}: tracking cost (recovery time on top)", fontsize=9)
-    figure.tight_layout()
+
+    from mcts_gait import paper
+    figure = paper.figure(name, summary)
     figure.savefig(os.path.join(out, f"{name}.png"), dpi=110)
     plt.close(figure)
 
