@@ -122,8 +122,14 @@ def logged_roots(folder: str, setup: MPCSetup, every: int = 1,
     if not len(records["time"]):
         raise LogError(f"{log_folder}: the log records no planner roots (a trot run, or a log "
                        f"from before roots were recorded)")
+    return roots_from_records(records, setup)[:limit]
+
+
+def roots_from_records(records: dict, setup: MPCSetup) -> list[tuple[str, search.Root]]:
+    """Planner roots from records of the log's ``roots`` stream (arrays with a leading axis:
+    time, state, feet, contact, swing_time, stance_time, command, height); named by time."""
     out = []
-    for i in range(len(records["time"]))[:limit]:
+    for i in range(len(records["time"])):
         state = jax.numpy.asarray(records["state"][i])
         forward, lateral, yaw_rate = (float(v) for v in records["command"][i])
         command = reference.Command.create(forward, lateral, yaw_rate, float(records["height"][i]))

@@ -125,7 +125,7 @@ class Rollouts:
                     sequences[chosen])
                 full = simulate.complete(key, sequences[chosen], depths[chosen] - 1,
                                          actions[chosen], states, config.rollouts,
-                                         config.tree_dt, config.timing)         # [size, M, H]
+                                         config.tree_dt, config.rollout_timing)  # [size, M, H]
                 weights = jnp.repeat(live.astype(jnp.float32), config.rollouts)
                 costs = simulate.rollout_costs(
                     root.problem, root.timers, full.reshape(-1, config.depth), weights,

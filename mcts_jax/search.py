@@ -86,6 +86,12 @@ class PlannerConfig:
         the expected cost under uniform random completion) or 'min' (the cheapest completion
         found: an estimate of the best continuation's cost, free of the random tail's bias
         towards short swings; see the README's planner-quality notes).
+      rollout_max_swing_legs: the rollout policy's limit on legs in swing at once. 2 (the
+        default) draws the random completions uniformly among the allowed contacts with at most
+        two feet off the ground; 4 is the paper's uniform completion over every allowed contact,
+        whose three- and four-leg swings dominate a node's mean cost and made the search lose
+        to a trot under its own objective (README: planner quality). The tree itself still
+        expands every allowed contact (``timing``).
     """
 
     tree_dt: float = 0.08
@@ -104,6 +110,7 @@ class PlannerConfig:
     virtual_loss: float = 1.0
     final_plan: str = "best_rollout"
     rollout_statistic: str = "mean"
+    rollout_max_swing_legs: int = 2
 
     def __post_init__(self):
         if not self.tree_dt > 0:
@@ -136,8 +143,18 @@ class PlannerConfig:
         if self.rollout_statistic not in ("mean", "min"):
             raise ValueError(f"rollout_statistic must be 'mean' or 'min', got "
                              f"{self.rollout_statistic!r}")
+        if not 0 <= self.rollout_max_swing_legs <= contact.NUM_LEGS:
+            raise ValueError(f"rollout_max_swing_legs must lie in [0, 4], got "
+                             f"{self.rollout_max_swing_legs}")
         if self.virtual_loss < 0:
             raise ValueError(f"virtual_loss must be non-negative, got {self.virtual_loss}")
+
+    @property
+    def rollout_timing(self) -> contact.TimingRules:
+        """The timing rules of the random completions (``timing`` + the rollout policy's
+        limit on legs in swing)."""
+        legs = min(self.timing.max_swing_legs, self.rollout_max_swing_legs)
+        return dataclasses.replace(self.timing, max_swing_legs=legs)
 
     @property
     def depth(self) -> int:

@@ -19,12 +19,13 @@ from tests.test_planner import CONFIG, SETUP, roots, swing_count
 
 REFERENCE = np.load(os.path.join(os.path.dirname(__file__), "data",
                                  "search_reference_trees.npz"))
+BEFORE = dataclasses.replace(CONFIG, rollout_max_swing_legs=4)   # the fixture's rollout policy
 CASES = {
-    "rollouts": (dataclasses.replace(CONFIG, rollouts=6), None, None),
-    "parallel": (dataclasses.replace(CONFIG, rollouts=6, parallel_expansions=2, capacity=80),
+    "rollouts": (dataclasses.replace(BEFORE, rollouts=6), None, None),
+    "parallel": (dataclasses.replace(BEFORE, rollouts=6, parallel_expansions=2, capacity=80),
                  None, None),
-    "hybrid": (dataclasses.replace(CONFIG, rollouts=4, value_mix=0.75), 2.0, swing_count),
-    "value": (dataclasses.replace(CONFIG, rollouts=0), 2.0, swing_count),
+    "hybrid": (dataclasses.replace(BEFORE, rollouts=4, value_mix=0.75), 2.0, swing_count),
+    "value": (dataclasses.replace(BEFORE, rollouts=0), 2.0, swing_count),
 }
 
 

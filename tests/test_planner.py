@@ -1,6 +1,7 @@
 """The MCTS planner: tree invariants, backpropagation, batching, the value hook, optimality."""
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -258,6 +259,30 @@ def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_obje
             continue                                                 # walking 0.12, 0.20
         row = bench_objective.compare(root, config, setup, seed)
         assert row["plan_over_best_trot"] <= 1.02, (name, row)
+
+
+def test_the_rollout_policy_lets_the_search_find_the_trot_from_steady_walking_roots():
+    """Root cause found in the planner-quality study (README): the paper's uniform completion
+    over every allowed contact (three- and four-leg swings included) dominates a node's mean cost
+    with hopeless tails, and the search lost to a trot under its own objective from steady
+    walking (plan / best trot-like median 1.50 at M = 120). From two roots a closed-loop run
+    logged (tests/data/steady_walk_roots.npz, 0.3 m/s without pushes), at M = 30, the default
+    rollout policy (at most two legs in swing) plans within 15 % of the best trot-like sequence
+    (exact QP + swing-time cost; 1.00–1.11 over seeds and roots); the uniform one is more than
+    30 % worse (1.47–1.82)."""
+    from mcts_gait import bench_objective
+    setup = MPCSetup()
+    records = dict(np.load(os.path.join(os.path.dirname(__file__), "data",
+                                        "steady_walk_roots.npz")))
+    logged = bench_objective.roots_from_records(records, setup)
+    config = search.PlannerConfig(rollouts=30)
+    assert config.rollout_max_swing_legs == 2
+    for seed, (name, root) in enumerate(logged):
+        row = bench_objective.compare(root, config, setup, seed)
+        assert row["plan_over_best_trot"] <= 1.15, (name, row)
+    uniform = dataclasses.replace(config, rollout_max_swing_legs=4)
+    row = bench_objective.compare(logged[0][1], uniform, setup, 0)
+    assert row["plan_over_best_trot"] > 1.3, row
 
 
 def test_the_default_objective_prefers_the_swings_that_track_best_in_closed_loop():
