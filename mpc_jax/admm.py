@@ -157,6 +157,31 @@ class BlockDiagonal:
         dense = jnp.einsum("...kab,kl->...kalb", self.blocks, eye)
         return dense.reshape(*batch, k * r, k * c)
 
+    @classmethod
+    def from_dense(cls, A, count: int) -> BlockDiagonal:
+        """The ``count`` equal diagonal blocks of a dense [..., m, n] matrix (entries off the
+        blocks are dropped: check them with :func:`block_count`)."""
+        A = jnp.asarray(A)
+        *batch, m, n = A.shape
+        r, c = m // count, n // count
+        grid = A.reshape(*batch, count, r, count, c)
+        index = jnp.arange(count)
+        return cls(jnp.moveaxis(grid[..., index, :, index, :], 0, -3))
+
+
+def block_count(A) -> int:
+    """The largest K such that the concrete dense matrix A [..., m, n] (every batch entry) is
+    block-diagonal with K equal blocks of [m/K, n/K] (1: no such structure). Host-side numpy."""
+    support = np.any(np.asarray(A) != 0, axis=tuple(range(np.ndim(A) - 2)))
+    m, n = support.shape
+    for k in range(min(m, n), 1, -1):
+        if m % k or n % k:
+            continue
+        rows, cols = np.arange(m) // (m // k), np.arange(n) // (n // k)
+        if not support[rows[:, None] != cols[None, :]].any():
+            return k
+    return 1
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -196,7 +221,11 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
     Args:
       P: [..., n, n] symmetric positive semidefinite cost matrix.
       q: [..., n] linear cost.
-      A: [..., m, n] constraint matrix, or a :class:`BlockDiagonal`.
+      A: [..., m, n] constraint matrix, or a :class:`BlockDiagonal`. A concrete dense A (not
+        traced by ``jit``) is searched for equal diagonal blocks (:func:`block_count`) and
+        solved as a ``BlockDiagonal`` if it has them; under ``jit`` pass
+        ``BlockDiagonal(blocks)`` (or ``BlockDiagonal.from_dense(A, K)``) to get the
+        block-sparse products.
       l, u: [..., m] bounds (may hold -inf / +inf).
       warm_start: optional ``(x, y)`` of shapes broadcastable to [..., n] and [..., m]; ``y`` may
         be None. Typically the previous solution of a similar problem. A problem whose warm
@@ -228,6 +257,9 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
 
 def _canonicalise(P, q, A, l, u, warm_start):
     """Checks shapes; returns batch-last arrays and the batch shape of the inputs."""
+    if (not isinstance(A, (BlockDiagonal, jax.core.Tracer)) and A is not None
+            and np.ndim(A) >= 2 and (count := block_count(A)) > 1):
+        A = BlockDiagonal.from_dense(A, count)        # a concrete dense A with block structure
     blocked = isinstance(A, BlockDiagonal)
     arrays = [P, q, A.blocks if blocked else A, l, u]
     for name, a in zip("PqAlu", arrays, strict=True):

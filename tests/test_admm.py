@@ -183,9 +183,35 @@ def test_block_diagonal_constraints_match_dense():
     l, u = -np.ones((3, k * r)), np.ones((3, k * r))
     with jax.enable_x64(True):
         a = admm.solve(P, q, admm.BlockDiagonal(blocks), l, u)
-        b = admm.solve(P, q, dense, l, u)
+        b = jax.jit(admm.solve)(P, q, dense, l, u)          # traced: the dense products
+        c = admm.solve(P, q, dense, l, u)                   # concrete: blocks detected
     np.testing.assert_allclose(a.x, b.x, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(a.objective, b.objective, rtol=1e-6)
+    np.testing.assert_allclose(c.x, b.x, rtol=1e-6, atol=1e-6)
+
+
+def test_block_count_finds_the_finest_equal_blocks():
+    rng = np.random.default_rng(7)
+    blocks = rng.normal(size=(4, 6, 4))
+    dense = np.asarray(admm.BlockDiagonal(jnp.asarray(blocks)).todense())
+    assert admm.block_count(dense) == 4
+    fine = dense.copy()
+    fine[np.ix_(np.arange(3), np.arange(2, 4))] = 0.0        # block 0 splits in two …
+    fine[np.ix_(np.arange(3, 6), np.arange(2))] = 0.0
+    assert admm.block_count(fine) == 4                       # … but the blocks must be equal
+    split = np.zeros((24, 16))
+    for k in range(8):                                       # 8 equal blocks of [3, 2]
+        split[3 * k:3 * k + 3, 2 * k:2 * k + 2] = rng.normal(size=(3, 2))
+    assert admm.block_count(split) == 8
+    leak = dense.copy()
+    leak[0, -1] = 1.0                                        # one entry off the blocks
+    assert admm.block_count(leak) == 1
+    assert admm.block_count(rng.normal(size=(5, 3))) == 1
+    batched = np.stack([dense, 2 * dense])                   # every batch entry counts
+    batched[1, -1, 0] = 1.0
+    assert admm.block_count(batched) == 1
+    np.testing.assert_allclose(admm.BlockDiagonal.from_dense(dense, 4).blocks, blocks,
+                               rtol=1e-6)
 
 
 def test_warm_start_from_solution_converges_at_first_check():
