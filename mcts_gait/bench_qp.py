@@ -11,6 +11,7 @@ the exact per-rollout QPs. Then the control loop's single warm-started MPC solve
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import platform
 import time
@@ -163,16 +164,18 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
 
 def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
     """One batch solved in float32 on each platform at hand (the device, and the CPU) and in
-    float64 on the device: iterations, solved fraction and the tracking cost's difference to
-    float64's. Separates the device's arithmetic from the algorithm."""
+    float64 on the device (and, on a GPU, with the solver's products on TF32 tensor cores):
+    iterations, solved fraction and the tracking cost's difference to float64's. Separates the
+    device's arithmetic from the algorithm."""
     problem, timers = walking_root(setup)
     schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
     qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
         problem, schedules)
     settings = dataclasses.asdict(setup.solver)
 
-    def solve_cost(qp):
-        solution = admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings)
+    def solve_cost(qp, precision=settings["matmul_precision"]):
+        solution = admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u,
+                              **dict(settings, matmul_precision=precision))
         return qp.cost(solution.x), solution.iterations, solution.status
 
     def row(name, result, reference):
@@ -200,11 +203,96 @@ def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
     for device in devices:
         result = jax.jit(solve_cost)(jax.device_put(qps, device))
         rows.append(row(f"{device.platform} float32", result, reference))
+    if devices[0].platform == "gpu":       # the solver's products on TF32 tensor cores
+        result = jax.jit(functools.partial(solve_cost, precision="default"))(qps)
+        rows.append(row("gpu TF32", result, reference))
     for r in rows:
         print(f"  {r['run']:<14} iterations median {r['iterations_median']:.0f} max "
               f"{r['iterations_max']:>5}, solved {100 * r['solved_fraction']:6.2f} %, P̃ vs "
               f"float64 median {100 * r['cost_difference_to_float64_median']:.3f} % max "
               f"{100 * r['cost_difference_to_float64_max']:.2f} %", flush=True)
+    return rows
+
+
+def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
+               depths=(1, 2, 3, 4), repeats: int = 5, seed: int = 0) -> list[dict]:
+    """Do an expansion's rollouts need fewer ADMM iterations when warm-started from the parent?
+
+    From the walking root, for a parent node at each depth (a random feasible path): its M
+    rollouts are solved, then the M rollouts of each of its children (the parent's path + the
+    child's contact + random completions: they share the parent's prefix) cold, and warm-started
+    from the parent's solutions (their mean x and y, or the cheapest rollout's). Reports the
+    iterations to tolerance (median, p90, max: the batch waits for the max) and, at the planner's
+    iteration cap, the solved fraction, the tracking cost's error against the solve to tolerance
+    and the batch's solve time."""
+    from mcts_jax import search, simulate
+    from mcts_jax.evaluators import node_state
+
+    config = search.PlannerConfig(rollouts=rollouts)
+    problem, timers = walking_root(setup)
+    horizon, rules, table = config.depth, config.timing, jnp.asarray(contact.CONTACTS)
+    build = jax.jit(lambda s: condensed.build_shared_qps(
+        problem, contact.to_schedule(table[s], config.tree_dt, setup.mpc.dt), setup.robot,
+        setup.mpc))
+
+    def solver(max_iter):
+        settings = dict(dataclasses.asdict(setup.solver), max_iter=max_iter)
+        return jax.jit(lambda qp, x0, y0: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings,
+                                                     warm_start=(x0, y0)))
+
+    exact, capped = solver(setup.solver.max_iter), solver(rollout_max_iter)
+    rows = []
+    for depth in depths:
+        key = jax.random.key(seed + depth)
+        prefix = contact.contact_index(contact.random_completion(key, timers, depth,
+                                                                 config.tree_dt, rules))
+        path = jnp.full(horizon, -1, jnp.int32).at[:depth].set(prefix)
+        parent = node_state(timers, path, config.tree_dt)
+        complete = functools.partial(simulate.complete, rollouts=rollouts,
+                                     tree_dt=config.tree_dt, rules=rules)
+        batch = jax.tree.map(lambda a: a[None], parent)
+        parent_sequences = complete(jax.random.fold_in(key, 1), path[None],
+                                    jnp.array([depth - 1]), prefix[-1:], batch)[0]
+        parent_qps = build(parent_sequences)
+        zeros_x = jnp.zeros(parent_qps.q.shape)
+        zeros_y = jnp.zeros(parent_qps.l.shape)
+        solved = exact(parent_qps, zeros_x, zeros_y)
+        cheapest = int(jnp.argmin(parent_qps.cost(solved.x)))
+        children = jnp.flatnonzero(contact.feasible_contacts(parent, rules))
+        states = jax.vmap(contact.advance, in_axes=(None, 0, None))(parent, table[children],
+                                                                    config.tree_dt)
+        sequences = complete(jax.random.fold_in(key, 2), jnp.tile(path, (len(children), 1)),
+                             jnp.full(len(children), depth), children, states)
+        qps = build(sequences.reshape(-1, horizon))
+        cold = (jnp.zeros(qps.q.shape), jnp.zeros(qps.l.shape))
+        reference_cost = np.asarray(qps.cost(exact(qps, *cold).x))
+        starts = {"cold": cold,
+                  "parent mean": (jnp.broadcast_to(jnp.mean(solved.x, 0), qps.q.shape),
+                                  jnp.broadcast_to(jnp.mean(solved.y, 0), qps.l.shape)),
+                  "parent cheapest": (jnp.broadcast_to(solved.x[cheapest], qps.q.shape),
+                                      jnp.broadcast_to(solved.y[cheapest], qps.l.shape))}
+        for name, (x0, y0) in starts.items():
+            iterations = np.asarray(exact(qps, x0, y0).iterations)
+            at_cap = capped(qps, x0, y0)
+            error = (np.abs(np.asarray(qps.cost(at_cap.x)) - reference_cost)
+                     / np.maximum(np.abs(reference_cost), 1e-9))
+            row = {"depth": depth, "children": int(len(children)), "qps": int(qps.q.shape[0]),
+                   "start": name, "iterations_median": float(np.median(iterations)),
+                   "iterations_p90": float(np.percentile(iterations, 90)),
+                   "iterations_max": int(iterations.max()),
+                   "capped_solved_fraction": float(np.mean(np.asarray(at_cap.status)
+                                                           == admm.Status.SOLVED)),
+                   "capped_cost_error_median": float(np.median(error)),
+                   "capped_cost_error_p99": float(np.percentile(error, 99)),
+                   "capped_solve_ms": 1e3 * median_time(capped, qps, x0, y0, repeats=repeats)}
+            rows.append(row)
+            print(f"  depth {depth} ({row['children']:2d} children, {row['qps']:4d} QPs) "
+                  f"{name:<16} iterations median {row['iterations_median']:4.0f} p90 "
+                  f"{row['iterations_p90']:4.0f} max {row['iterations_max']:4d} | at "
+                  f"{rollout_max_iter}: solved {100 * row['capped_solved_fraction']:5.1f} %, "
+                  f"P̃ error median {100 * row['capped_cost_error_median']:.2f} % p99 "
+                  f"{100 * row['capped_cost_error_p99']:.2f} %, "
+                  f"{row['capped_solve_ms']:.2f} ms", flush=True)
     return rows
 
 
@@ -290,6 +378,9 @@ def main(args) -> None:
     setup = MPCSetup() if args.setup is None else args.setup
     report = run(batch_sizes=tuple(args.batch), repeats=args.repeats, setup=setup,
                  osqp_count=args.osqp_count, exact_count=args.exact_count)
+    if args.warm_start:
+        print("rollouts of one expansion, cold or warm-started from the parent's solutions:")
+        report["warm_start"] = warm_start(setup, repeats=args.repeats)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)
