@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import textwrap
 
 import numpy as np
 
@@ -168,8 +169,10 @@ def figure(name: str, summary: dict):
             if paper is not None:
                 bars.annotate(f"paper {paper:+d} %", (i, values[i]), ha="center",
                               va="bottom", fontsize=7)
-        bars.set_title(CLAIMS.get(name, f"{name}: tracking cost (paper's increase on top)"),
-                       fontsize=8)
-    figure.suptitle(f"{name} — {summary.get('source', '')}", fontsize=8)
+        claim = CLAIMS.get(name, f"{name}: tracking cost (paper's increase on top)")
+        bars.set_title(textwrap.fill(claim, 90), fontsize=8)
+    source = summary.get("source", "")
+    source = os.path.relpath(source) if source else ""
+    figure.suptitle(f"{name} — {source}", fontsize=8)
     figure.tight_layout()
     return figure
