@@ -2,7 +2,9 @@
 
 ``Simulation(config).run(log_dir)`` streams the run's records to disk (``sim.log``) and returns a
 reader of them; ``sim.metrics`` turns the log into the figures of ``metrics.json``. Gait sources:
-a periodic trot, or the MCTS planner replanning from the executed contact state and timers. A
+a periodic trot, or the MCTS planner replanning from the executed contact state and timers (the
+controller runs on the CPU, the planner on JAX's default device: ``--device gpu`` puts only the
+planner on the GPU). A
 plan that fails (status failed, or non-finite values) is replaced by the last valid plan, or a
 trot when there is none, and counted as a fallback; a plan slower than the budget is counted
 (with ``sim.realtime`` the budget is enforced by ``plan_with_budget`` instead, at the price of
@@ -76,19 +78,21 @@ class Simulation:
             return (state, torques, timing, started, pushing,
                     schedule.fallen(measurement, sim.fall_height))
 
-        # jit keys its cache on whether arguments are committed to a device; committing every
-        # argument keeps the warm-up's compilations valid for the run (no compile mid-run).
-        device = jax.devices()[0]
+        # The 1 kHz controller (one small program per physics step) runs on the CPU; the planner
+        # on JAX's default device (a GPU where there is one), its root moved there. jit keys its
+        # cache on whether arguments are committed to a device; committing every argument keeps
+        # the warm-up's compilations valid for the run (no compile mid-run).
+        host, planner_device = jax.devices("cpu")[0], jax.devices()[0]
 
         def committed(function):
             return functools.wraps(function)(
-                lambda *args, **kwargs: function(*jax.device_put(args, device), **kwargs))
+                lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
 
         self._control = committed(control)
         self._settle, self._push = settle, push
         self._problem = committed(jax.jit(functools.partial(controller.mpc_problem,
                                                              setup=setup)))
-        self._committed = lambda tree: jax.device_put(tree, device)
+        self._committed = lambda tree: jax.device_put(tree, planner_device)
 
     # -- the physics side -------------------------------------------------------------------
 
