@@ -97,14 +97,19 @@ def advance(state: ContactState, contact: jax.Array, duration: float) -> Contact
 
 
 def random_completion(key: jax.Array, state: ContactState, length: int, duration: float,
-                      rules: TimingRules) -> jax.Array:
-    """A random continuation of ``length`` contacts, each drawn uniformly among the feasible ones.
+                      rules: TimingRules, max_swing_legs: int = NUM_LEGS) -> jax.Array:
+    """A random continuation of ``length`` contacts, each drawn uniformly among the feasible ones
+    with at most ``max_swing_legs`` legs in swing (among all feasible ones where the timing
+    rules leave none with so few: the continuation always obeys ``rules``).
 
     Returns:
       [length, 4] bool contacts (each held for ``duration``).
     """
+    few = jnp.sum(~jnp.asarray(CONTACTS), axis=1) <= max_swing_legs
+
     def step(state, key):
         mask = feasible_contacts(state, rules)
+        mask = jnp.where(jnp.any(mask & few), mask & few, mask)
         index = jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf))
         contact = jnp.asarray(CONTACTS)[index]
         return advance(state, contact, duration), contact

@@ -93,7 +93,8 @@ def _no_rollouts(sequences: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]
 class Rollouts:
     """Scores nodes by M random completions each and one batched QP solve (the vanilla
     planner). Uses the config's ``rollouts``, ``rollout_statistic``, ``rollout_max_iter``,
-    ``child_buckets``, timing rules and swing-time cost.
+    ``child_buckets``, timing rules, rollout policy (``rollout_max_swing_legs``) and
+    swing-time cost.
 
     Only the masked-in nodes are simulated: they are packed first and the rollouts run in the
     smallest batch of ``child_buckets`` (sizes out of every 16 slots) × M that holds them (one
@@ -125,7 +126,8 @@ class Rollouts:
                     sequences[chosen])
                 full = simulate.complete(key, sequences[chosen], depths[chosen] - 1,
                                          actions[chosen], states, config.rollouts,
-                                         config.tree_dt, config.rollout_timing)  # [size, M, H]
+                                         config.tree_dt, config.timing,
+                                         config.rollout_max_swing_legs)         # [size, M, H]
                 weights = jnp.repeat(live.astype(jnp.float32), config.rollouts)
                 costs = simulate.rollout_costs(
                     root.problem, root.timers, full.reshape(-1, config.depth), weights,

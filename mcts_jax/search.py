@@ -88,7 +88,8 @@ class PlannerConfig:
         towards short swings; see the README's planner-quality notes).
       rollout_max_swing_legs: the rollout policy's limit on legs in swing at once. 2 (the
         default) draws the random completions uniformly among the allowed contacts with at most
-        two feet off the ground; 4 is the paper's uniform completion over every allowed contact,
+        two feet off the ground (among all allowed ones where none has so few); 4 is the
+        paper's uniform completion over every allowed contact,
         whose three- and four-leg swings dominate a node's mean cost and made the search lose
         to a trot under its own objective (README: planner quality). The tree itself still
         expands every allowed contact (``timing``).
@@ -148,13 +149,6 @@ class PlannerConfig:
                              f"{self.rollout_max_swing_legs}")
         if self.virtual_loss < 0:
             raise ValueError(f"virtual_loss must be non-negative, got {self.virtual_loss}")
-
-    @property
-    def rollout_timing(self) -> contact.TimingRules:
-        """The timing rules of the random completions (``timing`` + the rollout policy's
-        limit on legs in swing)."""
-        legs = min(self.timing.max_swing_legs, self.rollout_max_swing_legs)
-        return dataclasses.replace(self.timing, max_swing_legs=legs)
 
     @property
     def depth(self) -> int:

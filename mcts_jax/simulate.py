@@ -61,7 +61,7 @@ def swing_time_cost(sequence: jax.Array, root: contact.ContactState, tree_dt: fl
 
 def complete(key: jax.Array, paths: jax.Array, depths: jax.Array, actions: jax.Array,
              states: contact.ContactState, rollouts: int, tree_dt: float,
-             rules: contact.TimingRules) -> jax.Array:
+             rules: contact.TimingRules, max_swing_legs: int = contact.NUM_LEGS) -> jax.Array:
     """Random completions of the sequences path + action of each candidate child.
 
     Args:
@@ -80,7 +80,8 @@ def complete(key: jax.Array, paths: jax.Array, depths: jax.Array, actions: jax.A
     steps = jnp.arange(horizon)
 
     def one(key, path, depth, action, state):
-        tail = contact.random_completion(key, state, horizon, tree_dt, rules)  # [H, 4]
+        tail = contact.random_completion(key, state, horizon, tree_dt, rules,
+                                         max_swing_legs)                     # [H, 4]
         tail = contact.contact_index(tail)
         shifted = tail[jnp.clip(steps - depth - 1, 0, horizon - 1)]
         return jnp.where(steps < depth, path, jnp.where(steps == depth, action, shifted))

@@ -88,6 +88,34 @@ def test_random_completions_respect_the_rules():
     assert len(seen) > 8           # uniform draws reach many contacts
 
 
+def test_the_rollout_policy_limits_legs_in_swing_unless_the_rules_force_more():
+    rules = contact.TimingRules()
+    keys = jax.random.split(jax.random.key(1), 200)
+
+    def swing_legs(state, max_swing_legs):
+        completions = jax.vmap(lambda k: contact.random_completion(
+            k, state, 8, 0.08, rules, max_swing_legs))(keys)
+        counts = []
+        for sequence in np.asarray(completions):
+            current = state
+            for step in sequence:
+                assert contact.feasible_contacts(current, rules)[
+                    int(contact.contact_index(jnp.asarray(step)))]
+                current = contact.advance(current, jnp.asarray(step), 0.08)
+            counts.append((~sequence).sum(axis=1))
+        return np.array(counts)                                       # [200, 8]
+
+    standing = contact.ContactState.create([1, 1, 1, 1], stance_time=[0.2] * 4)
+    assert swing_legs(standing, 2).max() == 2
+    assert swing_legs(standing, 4).max() == 4                          # the paper's uniform draw
+    # three legs just lifted (locked in swing for 0.24 s), the fourth past its minimum stance:
+    # no allowed contact has ≤ 2 legs in swing at first, so all allowed ones are drawn from
+    locked = contact.ContactState.create([0, 0, 0, 1], [0.08, 0.08, 0.08, 0], [0, 0, 0, 0.2])
+    counts = swing_legs(locked, 2)
+    assert set(counts[:, 0]) == {3, 4} and set(counts[:, 1]) == {3, 4}
+    assert counts[:, 2:].max() <= 2                 # once the swings may end: at most two
+
+
 def test_schedule_repeats_each_tree_step():
     sequence = jnp.asarray(contact.CONTACTS[[15, 9, 6]])
     schedule = contact.to_schedule(sequence, 0.08, 0.04)
