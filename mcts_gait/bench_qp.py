@@ -214,6 +214,30 @@ def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
     return rows
 
 
+def dense_constraints(setup: MPCSetup, batch: int = 1920, repeats: int = 5,
+                      seed: int = 0) -> dict:
+    """One batch of rollout QPs with A given three ways: dense under ``jit`` (its values
+    unseen: dense products), dense and concrete (``admm.solve`` finds its diagonal blocks), and
+    as ``admm.BlockDiagonal``; median solve times [ms] with the MPC's solver settings."""
+    problem, timers = walking_root(setup)
+    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+    qps = condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc)
+    P, q, l, u = (np.asarray(a) for a in (qps.P, qps.q, qps.l, qps.u))
+    dense = np.asarray(qps.A.todense())
+    settings = dataclasses.asdict(setup.solver)
+    traced = jax.jit(lambda P, q, A, l, u: admm.solve(P, q, A, l, u, **settings).x)
+    row = {"batch": batch, "blocks_found": admm.block_count(dense),
+           "dense_jit_ms": 1e3 * median_time(traced, P, q, dense, l, u, repeats=repeats),
+           "dense_concrete_ms": 1e3 * median_time(
+               lambda: admm.solve(P, q, dense, l, u, **settings).x, repeats=repeats),
+           "block_diagonal_ms": 1e3 * median_time(
+               lambda: admm.solve(P, q, qps.A, l, u, **settings).x, repeats=repeats)}
+    print(f"A of batch {batch} given dense under jit {row['dense_jit_ms']:.1f} ms, dense and "
+          f"concrete ({row['blocks_found']} blocks found) {row['dense_concrete_ms']:.1f} ms, as "
+          f"BlockDiagonal {row['block_diagonal_ms']:.1f} ms", flush=True)
+    return row
+
+
 def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
                depths=(1, 2, 3, 4), repeats: int = 5, seed: int = 0) -> list[dict]:
     """Do an expansion's rollouts need fewer ADMM iterations when warm-started from the parent?
@@ -249,7 +273,8 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
         path = jnp.full(horizon, -1, jnp.int32).at[:depth].set(prefix)
         parent = node_state(timers, path, config.tree_dt)
         complete = functools.partial(simulate.complete, rollouts=rollouts,
-                                     tree_dt=config.tree_dt, rules=rules)
+                                     tree_dt=config.tree_dt, rules=rules,
+                                     max_swing_legs=config.rollout_max_swing_legs)
         batch = jax.tree.map(lambda a: a[None], parent)
         parent_sequences = complete(jax.random.fold_in(key, 1), path[None],
                                     jnp.array([depth - 1]), prefix[-1:], batch)[0]
@@ -378,6 +403,8 @@ def main(args) -> None:
     setup = MPCSetup() if args.setup is None else args.setup
     report = run(batch_sizes=tuple(args.batch), repeats=args.repeats, setup=setup,
                  osqp_count=args.osqp_count, exact_count=args.exact_count)
+    if args.dense_a:
+        report["dense_constraints"] = dense_constraints(setup, repeats=args.repeats)
     if args.warm_start:
         print("rollouts of one expansion, cold or warm-started from the parent's solutions:")
         report["warm_start"] = warm_start(setup, repeats=args.repeats)
