@@ -49,8 +49,6 @@ def main(args) -> None:
         bench_qp.print_breakdown(qp["breakdown_unrolled"])
     print("numerics of one batch of 1920 (the same QPs):", flush=True)
     qp["numerics"] = bench_qp.numerics(setup, 1920)
-    print("rollouts of one expansion, cold or warm-started from the parent's solutions:",
-          flush=True)
     qp["warm_start"] = bench_qp.warm_start(setup, repeats=args.repeats)
     _write(args.out, "qp", qp)
     best = max(qp["batches"], key=lambda r: r["qps_per_s"])

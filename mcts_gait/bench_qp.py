@@ -58,6 +58,14 @@ def rollout_schedules(key, timers, count: int, setup: MPCSetup,
     return contact.to_schedule(sequences, TREE_DT, setup.mpc.dt)
 
 
+def rollout_qps(setup: MPCSetup, batch: int, seed: int = 0) -> condensed.QP:
+    """One batch of rollout QPs (shared P and A) of random completions from the walking root."""
+    problem, timers = walking_root(setup)
+    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+    return jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
+        problem, schedules)
+
+
 def median_time(fn, *args, repeats: int) -> float:
     """Median wall time [s] of ``fn(*args)`` over ``repeats`` calls, after one warm-up call."""
     jax.block_until_ready(fn(*args))
@@ -129,10 +137,7 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
     Timed with fixed iteration counts (tolerances that never trigger, ρ fixed): the setup is the
     intercept and the per-iteration time the slope of time against iterations. ``solver``
     overrides solver settings (e.g. ``unroll=True``)."""
-    problem, timers = walking_root(setup)
-    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
-    qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
-        problem, schedules)
+    qps = rollout_qps(setup, batch, seed)
     settings = dict(dataclasses.asdict(setup.solver), **solver)
 
     def fixed(iterations):
@@ -167,10 +172,7 @@ def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
     float64 on the device (and, on a GPU, with the solver's products on TF32 tensor cores):
     iterations, solved fraction and the tracking cost's difference to float64's. Separates the
     device's arithmetic from the algorithm."""
-    problem, timers = walking_root(setup)
-    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
-    qps = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
-        problem, schedules)
+    qps = rollout_qps(setup, batch, seed)
     settings = dataclasses.asdict(setup.solver)
 
     def solve_cost(qp, precision=settings["matmul_precision"]):
@@ -219,9 +221,7 @@ def dense_constraints(setup: MPCSetup, batch: int = 1920, repeats: int = 5,
     """One batch of rollout QPs with A given three ways: dense under ``jit`` (its values
     unseen: dense products), dense and concrete (``admm.solve`` finds its diagonal blocks), and
     as ``admm.BlockDiagonal``; median solve times [ms] with the MPC's solver settings."""
-    problem, timers = walking_root(setup)
-    schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
-    qps = condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc)
+    qps = rollout_qps(setup, batch, seed)
     P, q, l, u = (np.asarray(a) for a in (qps.P, qps.q, qps.l, qps.u))
     dense = np.asarray(qps.A.todense())
     settings = dataclasses.asdict(setup.solver)
@@ -265,6 +265,8 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
                                                      warm_start=(x0, y0)))
 
     exact, capped = solver(setup.solver.max_iter), solver(rollout_max_iter)
+    print("rollouts of one expansion, cold or warm-started from the parent's solutions:",
+          flush=True)
     rows = []
     for depth in depths:
         key = jax.random.key(seed + depth)
@@ -406,7 +408,6 @@ def main(args) -> None:
     if args.dense_a:
         report["dense_constraints"] = dense_constraints(setup, repeats=args.repeats)
     if args.warm_start:
-        print("rollouts of one expansion, cold or warm-started from the parent's solutions:")
         report["warm_start"] = warm_start(setup, repeats=args.repeats)
     if args.json:
         with open(args.json, "w") as f:
