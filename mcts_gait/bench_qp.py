@@ -219,7 +219,7 @@ def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
 def dense_constraints(setup: MPCSetup, batch: int = 1920, repeats: int = 5,
                       seed: int = 0) -> dict:
     """One batch of rollout QPs with A given three ways: dense under ``jit`` (its values
-    unseen: dense products), dense and concrete (``admm.solve`` finds its diagonal blocks), and
+    unseen: dense products), dense as numpy (``admm.solve`` finds its diagonal blocks), and
     as ``admm.BlockDiagonal``; median solve times [ms] with the MPC's solver settings."""
     qps = rollout_qps(setup, batch, seed)
     P, q, l, u = (np.asarray(a) for a in (qps.P, qps.q, qps.l, qps.u))
@@ -228,12 +228,12 @@ def dense_constraints(setup: MPCSetup, batch: int = 1920, repeats: int = 5,
     traced = jax.jit(lambda P, q, A, l, u: admm.solve(P, q, A, l, u, **settings).x)
     row = {"batch": batch, "blocks_found": admm.block_count(dense),
            "dense_jit_ms": 1e3 * median_time(traced, P, q, dense, l, u, repeats=repeats),
-           "dense_concrete_ms": 1e3 * median_time(
+           "dense_numpy_ms": 1e3 * median_time(
                lambda: admm.solve(P, q, dense, l, u, **settings).x, repeats=repeats),
            "block_diagonal_ms": 1e3 * median_time(
                lambda: admm.solve(P, q, qps.A, l, u, **settings).x, repeats=repeats)}
-    print(f"A of batch {batch} given dense under jit {row['dense_jit_ms']:.1f} ms, dense and "
-          f"concrete ({row['blocks_found']} blocks found) {row['dense_concrete_ms']:.1f} ms, as "
+    print(f"A of batch {batch} given dense under jit {row['dense_jit_ms']:.1f} ms, dense "
+          f"numpy ({row['blocks_found']} blocks found) {row['dense_numpy_ms']:.1f} ms, as "
           f"BlockDiagonal {row['block_diagonal_ms']:.1f} ms", flush=True)
     return row
 

@@ -85,7 +85,7 @@ def _parser() -> argparse.ArgumentParser:
     qp.add_argument("--exact-count", type=_positive_int, default=480,
                     help="rollouts per batch also solved with their exact per-rollout QP")
     qp.add_argument("--dense-a", action="store_true",
-                    help="also: batch 1920 with A dense (under jit, concrete) and block-diagonal")
+                    help="also: batch 1920 with A dense (under jit, numpy) and block-diagonal")
     qp.add_argument("--warm-start", action="store_true",
                     help="also: one expansion's rollouts cold and warm-started from the parent")
     planner = which.add_parser("planner", help="MCTS plan times: vanilla, M=5, hybrid")

@@ -221,11 +221,11 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
     Args:
       P: [..., n, n] symmetric positive semidefinite cost matrix.
       q: [..., n] linear cost.
-      A: [..., m, n] constraint matrix, or a :class:`BlockDiagonal`. A concrete dense A (not
-        traced by ``jit``) is searched for equal diagonal blocks (:func:`block_count`) and
-        solved as a ``BlockDiagonal`` if it has them; under ``jit`` pass
-        ``BlockDiagonal(blocks)`` (or ``BlockDiagonal.from_dense(A, K)``) to get the
-        block-sparse products.
+      A: [..., m, n] constraint matrix, or a :class:`BlockDiagonal`. A numpy A (host data:
+        no device copy is made to look at it) is searched for equal diagonal blocks
+        (:func:`block_count`) and solved as a ``BlockDiagonal`` if it has them; for a JAX array
+        or under ``jit`` pass ``BlockDiagonal(blocks)`` (or ``BlockDiagonal.from_dense(A, K)``)
+        to get the block-sparse products.
       l, u: [..., m] bounds (may hold -inf / +inf).
       warm_start: optional ``(x, y)`` of shapes broadcastable to [..., n] and [..., m]; ``y`` may
         be None. Typically the previous solution of a similar problem. A problem whose warm
@@ -257,9 +257,8 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
 
 def _canonicalise(P, q, A, l, u, warm_start):
     """Checks shapes; returns batch-last arrays and the batch shape of the inputs."""
-    if (not isinstance(A, (BlockDiagonal, jax.core.Tracer)) and A is not None
-            and np.ndim(A) >= 2 and (count := block_count(A)) > 1):
-        A = BlockDiagonal.from_dense(A, count)        # a concrete dense A with block structure
+    if isinstance(A, np.ndarray) and A.ndim >= 2 and (count := block_count(A)) > 1:
+        A = BlockDiagonal.from_dense(A, count)        # a host (numpy) A with block structure
     blocked = isinstance(A, BlockDiagonal)
     arrays = [P, q, A.blocks if blocked else A, l, u]
     for name, a in zip("PqAlu", arrays, strict=True):

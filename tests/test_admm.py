@@ -184,7 +184,7 @@ def test_block_diagonal_constraints_match_dense():
     with jax.enable_x64(True):
         a = admm.solve(P, q, admm.BlockDiagonal(blocks), l, u)
         b = jax.jit(admm.solve)(P, q, dense, l, u)          # traced: the dense products
-        c = admm.solve(P, q, dense, l, u)                   # concrete: blocks detected
+        c = admm.solve(P, q, dense, l, u)                   # numpy: blocks detected
     np.testing.assert_allclose(a.x, b.x, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(a.objective, b.objective, rtol=1e-6)
     np.testing.assert_allclose(c.x, b.x, rtol=1e-6, atol=1e-6)
