@@ -250,9 +250,12 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
 
 
 # ---------------------------------------------------------------------------------------------
-# Internal layout: the batch is the *last* axis of every array (x is [n, B], v is [m, B]), which
-# keeps the per-row work contiguous along the batch, and the shared data carry a batch axis of
-# size 1 (P is [n, n, 1] shared or [n, n, B] batched), so one code path serves both modes.
+# Internal layout: the batch is the *last* axis of every vector (x is [n, B], v is [m, B]) and of
+# the blocks of a BlockDiagonal A ([K, r, c, B']), which keeps the per-row work contiguous along
+# the batch, and the *first* axis of the dense matrices (P, a dense A and the KKT inverse are
+# [B', p, q]), the layout of a batched matrix-vector product (batch-last matrices made the CPU's
+# batched products 18× slower). Shared data carry a batch axis of size 1 (B' = 1: P is [1, n, n]
+# shared or [B, n, n] batched), so one code path serves both modes.
 
 
 def _canonicalise(P, q, A, l, u, warm_start):
@@ -292,14 +295,17 @@ def _canonicalise(P, q, A, l, u, warm_start):
         raise ValueError(f"batch dimensions do not broadcast: P {P.shape}, A {a_shape}, "
                          f"q {q.shape}, l {l.shape}, u {u.shape}") from err
     batch = int(np.prod(batch_shape, dtype=int))
+    def first(x, tail):
+        return jnp.broadcast_to(x, batch_shape + tail).reshape((batch,) + tail)
+
     def last(x, tail):
-        x = jnp.broadcast_to(x, batch_shape + tail).reshape((batch,) + tail)
-        return jnp.moveaxis(x, 0, -1)
+        return jnp.moveaxis(first(x, tail), 0, -1)
 
     if P.ndim == 2 and not a_batch:      # shared: a batch axis of size 1
-        P, a_data = P[..., None], a_data[..., None]
+        P, a_data = P[None], a_data[..., None] if blocked else a_data[None]
     else:
-        P, a_data = last(P, (n, n)), last(a_data, a_data.shape[-core:])
+        P = first(P, (n, n))
+        a_data = (last if blocked else first)(a_data, a_data.shape[-core:])
     A = BlockDiagonal(a_data) if blocked else a_data
     x0 = jnp.zeros((n, batch), dtype)
     y0 = jnp.zeros((m, batch), dtype)
@@ -328,8 +334,8 @@ def _canonicalise(P, q, A, l, u, warm_start):
 
 
 def _matmul(M, x):
-    """[p, q, 1 | B] × [q, B] → [p, B]."""
-    return M[..., 0] @ x if M.shape[-1] == 1 else jnp.einsum("pqb,qb->pb", M, x)
+    """[1 | B, p, q] × [q, B] → [p, B]."""
+    return M[0] @ x if M.shape[0] == 1 else jnp.einsum("bpq,qb->pb", M, x)
 
 
 def _a_matvec(A, x):
@@ -353,17 +359,17 @@ def _a_rmatvec(A, y):
         for i in range(1, r):
             out = out + A.blocks[:, i, :, :] * yr[:, None, i, :]
         return out.reshape(k * c, -1)
-    return A[..., 0].T @ y if A.shape[-1] == 1 else jnp.einsum("pqb,pb->qb", A, y)
+    return A[0].T @ y if A.shape[0] == 1 else jnp.einsum("bpq,pb->qb", A, y)
 
 
 def _a_gram(A, rho):
-    """Aᵀ diag(rho) A as a dense [n, n, B'] matrix, rho [m, 1 | B]."""
+    """Aᵀ diag(rho) A as a dense [B', n, n] matrix, rho [m, 1 | B]."""
     if isinstance(A, BlockDiagonal):
         k, r, c, _ = A.blocks.shape
-        grams = jnp.einsum("kiab,kib,kicb->kacb", A.blocks, rho.reshape(k, r, -1), A.blocks)
+        grams = jnp.einsum("kiab,kib,kicb->bkac", A.blocks, rho.reshape(k, r, -1), A.blocks)
         eye = jnp.eye(k, dtype=grams.dtype)
-        return jnp.einsum("kacb,kl->kalcb", grams, eye).reshape(k * c, k * c, -1)
-    return jnp.einsum("mab,mb,mcb->acb", A, rho, A)
+        return jnp.einsum("bkac,kl->bkalc", grams, eye).reshape(-1, k * c, k * c)
+    return jnp.einsum("bma,mb,bmc->bac", A, rho, A)
 
 
 def _a_row_norms(A):
@@ -371,7 +377,7 @@ def _a_row_norms(A):
     if isinstance(A, BlockDiagonal):
         k, r, _, b = A.blocks.shape
         return jnp.max(jnp.abs(A.blocks), axis=2).reshape(k * r, b)
-    return jnp.max(jnp.abs(A), axis=1, initial=0.0)
+    return jnp.max(jnp.abs(A), axis=2, initial=0.0).T
 
 
 def _a_col_norms(A):
@@ -379,7 +385,7 @@ def _a_col_norms(A):
     if isinstance(A, BlockDiagonal):
         k, _, c, b = A.blocks.shape
         return jnp.max(jnp.abs(A.blocks), axis=1).reshape(k * c, b)
-    return jnp.max(jnp.abs(A), axis=0, initial=0.0)
+    return jnp.max(jnp.abs(A), axis=1, initial=0.0).T
 
 
 def _a_scale(A, E, D):
@@ -387,7 +393,7 @@ def _a_scale(A, E, D):
     if isinstance(A, BlockDiagonal):
         k, r, c, b = A.blocks.shape
         return BlockDiagonal(A.blocks * E.reshape(k, r, 1, -1) * D.reshape(k, 1, c, -1))
-    return E[:, None] * A * D[None]
+    return E.T[:, :, None] * A * D.T[:, None, :]
 
 
 def _limit(v):
@@ -408,23 +414,23 @@ def _ruiz(P, A, q, iterations, shared):
     In shared mode the cost scale uses the batch's mean ‖Dq‖∞. Returns scaled P, A and the
     scaling.
     """
-    n, _, b = P.shape
+    b, n, _ = P.shape
     m = _a_row_norms(A).shape[0]
     D = jnp.ones((n, b), P.dtype)
     E = jnp.ones((m, b), P.dtype)
     c = jnp.ones((b,), P.dtype)
     for _ in range(iterations):
-        col = jnp.maximum(jnp.max(jnp.abs(P), axis=0), _a_col_norms(A))
+        col = jnp.maximum(jnp.max(jnp.abs(P), axis=1).T, _a_col_norms(A))
         d = 1.0 / jnp.sqrt(_limit(col))
         e = 1.0 / jnp.sqrt(_limit(_a_row_norms(A)))
-        P = d[:, None] * P * d[None]
+        P = d.T[:, :, None] * P * d.T[:, None, :]
         A = _a_scale(A, e, d)
         D, E = D * d, E * e
-        mean_col = _limit(jnp.mean(jnp.max(jnp.abs(P), axis=0), axis=0))
+        mean_col = _limit(jnp.mean(jnp.max(jnp.abs(P), axis=1), axis=1))
         q_norm = jnp.max(jnp.abs(D * q), axis=0)
         q_norm = jnp.mean(q_norm, keepdims=True) if shared else q_norm
         gamma = 1.0 / _limit(jnp.maximum(mean_col, _limit(c * q_norm)))
-        P = gamma * P
+        P = gamma[:, None, None] * P
         c = c * gamma
     return P, A, _Scaling(D, E, c)
 
@@ -461,19 +467,16 @@ def _rho_vector(rho, row_type):
 
 
 def _kkt_inverse(data, rho_vec, sigma):
-    """((P̄ + σI + Āᵀdiag(ρ)Ā)⁻¹ [n, n, B'], factorised [B']) by Cholesky factorisation.
+    """((P̄ + σI + Āᵀdiag(ρ)Ā)⁻¹ [B', n, n], factorised [B']) by Cholesky factorisation.
 
     Where the matrix is not positive definite (P not positive semidefinite) the factorisation
     fails: that problem's inverse is zero (its iterates stay finite) and ``factorised`` False."""
-    n = data.P.shape[0]
+    n = data.P.shape[-1]
     eye = jnp.eye(n, dtype=data.P.dtype)
-    kkt = data.P + sigma * eye[..., None] + _a_gram(data.A, rho_vec)
-    kkt = jnp.moveaxis(kkt, -1, 0)
-    chol = jnp.linalg.cholesky(kkt)
+    chol = jnp.linalg.cholesky(data.P + sigma * eye + _a_gram(data.A, rho_vec))
     factorised = jnp.all(jnp.isfinite(chol), axis=(1, 2))
     inverse = jax.vmap(lambda L: jax.scipy.linalg.cho_solve((L, True), eye))(chol)
-    inverse = jnp.where(factorised[:, None, None], inverse, 0.0)
-    return jnp.moveaxis(inverse, 0, -1), factorised
+    return jnp.where(factorised[:, None, None], inverse, 0.0), factorised
 
 
 def _slack_dual(v, rho_vec, bounds):
@@ -583,7 +586,7 @@ def _objective(data, bounds, x):
 class _Loop(NamedTuple):
     it: _Iterate           # [n | m, B]
     rho: jax.Array         # [B'] (B' = 1 when shared)
-    kkt_inv: jax.Array     # [n, n, B']
+    kkt_inv: jax.Array     # [B', n, n]
     status: jax.Array      # [B] int32, -1 while running
     iterations: jax.Array  # [B] int32
     count: jax.Array       # [] iterations run by the loop
@@ -598,17 +601,19 @@ class _Problem(NamedTuple):
 
 def _sanitise(P, q, A, l, u):
     """Validity of each problem; invalid data is replaced by a harmless zero problem."""
-    a_data = A.blocks if isinstance(A, BlockDiagonal) else A
-    finite_data = (jnp.isfinite(P).all(axis=(0, 1))
-                   & jnp.isfinite(a_data).reshape(-1, a_data.shape[-1]).all(axis=0))
+    blocked = isinstance(A, BlockDiagonal)
+    a_finite = (jnp.isfinite(A.blocks).reshape(-1, A.blocks.shape[-1]).all(axis=0) if blocked
+                else jnp.isfinite(A).all(axis=(1, 2)))
+    finite_data = jnp.isfinite(P).all(axis=(1, 2)) & a_finite         # [B']
     valid = (finite_data & jnp.isfinite(q).all(0) & ~jnp.isnan(l).any(0) & ~jnp.isnan(u).any(0))
     crossed = valid & (l > u).any(0)
     ok = valid & ~crossed
     q = jnp.where(ok, q, 0.0)
     l = jnp.where(ok, jnp.clip(l, -INFINITY, INFINITY), -INFINITY)
     u = jnp.where(ok, jnp.clip(u, -INFINITY, INFINITY), INFINITY)
-    P = jnp.where(finite_data, P, 0.0)
-    A = jax.tree.map(lambda a: jnp.where(finite_data, a, 0.0), A)
+    P = jnp.where(finite_data[:, None, None], P, 0.0)
+    A = (BlockDiagonal(jnp.where(finite_data, A.blocks, 0.0)) if blocked
+         else jnp.where(finite_data[:, None, None], A, 0.0))
     status = jnp.where(~valid, Status.NON_FINITE_INPUT,
                        jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1)).astype(jnp.int32)
     return P, q, A, l, u, status
@@ -629,7 +634,7 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
 
     def refactorise(change, rho, loop):
         inverse, factorised = kkt_inverse(rho)
-        return jnp.where(change, inverse, loop.kkt_inv), change & ~factorised
+        return jnp.where(change[:, None, None], inverse, loop.kkt_inv), change & ~factorised
 
     def run_chunk(loop, rho_vec, active_steps):
         """check_termination iterations, of which the first ``active_steps`` take effect."""
@@ -712,9 +717,21 @@ def _result(problem: _Problem, loop: _Loop, settings: Settings) -> Solution:
                     prim_res=chk.prim_res, dual_res=chk.dual_res)
 
 
-def _take(tree, index, batch):
-    """The problems ``index`` of every per-problem array (last axis of size ``batch``)."""
-    return jax.tree.map(lambda a: a[..., index] if a.ndim and a.shape[-1] == batch else a, tree)
+def _take(problem: _Problem, loop: _Loop, index, batch: int) -> tuple[_Problem, _Loop]:
+    """The problems ``index`` of a batch of ``batch``: of every per-problem array (batch-last
+    vectors and blocks, batch-first dense matrices; shared data, of batch axis 1, stay)."""
+    def vector(a):
+        return a[..., index] if a.ndim and a.shape[-1] == batch else a
+
+    def matrix(a):
+        return a[index] if a.shape[0] == batch else a
+
+    data = problem.data
+    A = jax.tree.map(vector, data.A) if isinstance(data.A, BlockDiagonal) else matrix(data.A)
+    taken = _Problem(_Data(matrix(data.P), A, jax.tree.map(vector, data.scaling)),
+                     jax.tree.map(vector, problem.bounds), vector(problem.row_type))
+    vectors = jax.tree.map(vector, loop._replace(kkt_inv=None))
+    return taken, vectors._replace(kkt_inv=matrix(loop.kkt_inv))
 
 
 def _put(tree, index, values, batch):
@@ -729,7 +746,7 @@ def _solve(P, q, A, l, u, x0, y0, *, settings: Settings) -> Solution:
 
 
 def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
-    shared = P.shape[-1] == 1
+    shared = P.shape[0] == 1
     batch = q.shape[1]
     P, q, A, l, u, status0 = _sanitise(P, q, A, l, u)
     Ps, As, scaling = _ruiz(P, A, q, settings.scaling, shared)
@@ -761,7 +778,7 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     result = _result(problem, loop, settings)
     if 0 < tail < batch:
         index = jnp.argsort(loop.status >= 0, stable=True)[:tail]    # the running ones first
-        sub_problem, sub_loop = _take(problem, index, batch), _take(loop, index, batch)
+        sub_problem, sub_loop = _take(problem, loop, index, batch)
         sub_loop = _run(sub_problem, sub_loop, settings, shared, until_running=0)
         result = _put(result, index, _result(sub_problem, sub_loop, settings), batch)
     return jax.tree.map(lambda a: a.T, result)
