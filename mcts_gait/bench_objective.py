@@ -111,17 +111,28 @@ def swing_classes(root: search.Root, config: search.PlannerConfig, setup: MPCSet
     return out
 
 
-def logged_roots(folder: str, setup: MPCSetup, every: int = 1,
-                 limit: int | None = None) -> list[tuple[str, search.Root]]:
+def logged_roots(folder: str, setup: MPCSetup, every: int = 1, limit: int | None = None,
+                 after_push: float | None = None) -> list[tuple[str, search.Root]]:
     """The planner's roots recorded by a closed-loop run (its log's ``roots`` stream): every
-    ``every``-th, at most ``limit``; named by their time [s]. Raises LogError if the folder has
-    no log or the log has no roots (a log written before roots were recorded)."""
+    ``every``-th, at most ``limit``; with ``after_push`` [s] only those planned within that
+    time after the start of a push (the log's ``pushes`` stream). Named by their time [s].
+    Raises LogError if the folder has no log, the log has no roots (a log written before roots
+    were recorded) or, with ``after_push``, no root follows a push."""
     log_folder = os.path.join(folder, "log") if os.path.isdir(os.path.join(folder, "log")) \
         else folder
-    records = LogReader(log_folder).read("roots", stride=every)
+    reader = LogReader(log_folder)
+    records = reader.read("roots", stride=every)
     if not len(records["time"]):
         raise LogError(f"{log_folder}: the log records no planner roots (a trot run, or a log "
                        f"from before roots were recorded)")
+    if after_push is not None:
+        pushes = reader.read("pushes")["time"]
+        since = records["time"][:, None] - pushes[None, :]
+        keep = ((since >= 0) & (since <= after_push)).any(axis=1)
+        if not keep.any():
+            raise LogError(f"{log_folder}: no planner root within {after_push} s after a push "
+                           f"({len(pushes)} pushes logged)")
+        records = {key: value[keep] for key, value in records.items()}
     return roots_from_records(records, setup)[:limit]
 
 
@@ -223,7 +234,7 @@ def main(args) -> None:
                         source="--set")
     named_roots = None
     if args.log:
-        named_roots = logged_roots(args.log, setup, args.every, args.limit)
+        named_roots = logged_roots(args.log, setup, args.every, args.limit, args.after_push)
     report = run(setup, tuple(args.rollouts), planner, named_roots,
                  tuple(args.swing_references))
     if args.json:

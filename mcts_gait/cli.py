@@ -127,6 +127,8 @@ def _parser() -> argparse.ArgumentParser:
     objective.add_argument("--every", type=_positive_int, default=1,
                            help="with --log: every K-th root")
     objective.add_argument("--limit", type=_positive_int, help="with --log: at most N roots")
+    objective.add_argument("--after-push", type=float, metavar="S",
+                           help="with --log: only roots planned within S seconds after a push")
     objective.add_argument("--swing-references", type=float, nargs="+", default=[0.24, 0.32],
                            metavar="S", help="reference swing times the trot-like schedules "
                                              "are also scored with (default: 0.24 0.32)")

@@ -120,6 +120,8 @@ def test_planner_roots_hold_the_executed_phase_timers(mcts_simulation, tmp_path)
     reference = np.asarray(rebuilt[3][1].problem.reference)        # the commanded walk
     np.testing.assert_allclose(np.linalg.norm(reference[:, 3:5], axis=1), FORWARD, rtol=1e-5)
     np.testing.assert_allclose(reference[:, 2], roots["height"][3], rtol=1e-6)
+    with pytest.raises(LogError, match="no planner root within 0.5 s after a push"):
+        bench_objective.logged_roots(str(tmp_path / "run"), mcts_simulation.setup, after_push=0.5)
 
 
 def test_controller_under_vmap_matches_one_robot_at_a_time(trot_run):
