@@ -165,8 +165,7 @@ def test_kill_9_then_the_same_command_gives_the_same_dataset(tiny_dataset, tmp_p
     then finishes: the dataset equals the uninterrupted in-process one, array for array."""
     reference, _ = tiny_dataset
     out = tmp_path / "killed"
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env = dict(os.environ)          # the suite's compilation cache (conftest)
     env.pop("XLA_FLAGS", None)
     process = subprocess.Popen(_command(out), env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE)
@@ -202,8 +201,7 @@ def test_two_processes_write_one_dataset(tiny_dataset, tmp_path):
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env = dict(os.environ)          # the suite's compilation cache (conftest)
     env.pop("XLA_FLAGS", None)
     processes = [subprocess.Popen(_command(out) + [
         "--processes", "2", "--process-id", str(i), "--coordinator", f"localhost:{port}"],

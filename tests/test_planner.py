@@ -249,11 +249,12 @@ def test_planner_is_near_optimal_against_exhaustive_search():
 def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_objective():
     """The root cause of the planner losing to a trot (README, planner quality): the greedy
     mean-cost path pays for the random-completion bias; the cheapest scored sequence does not.
-    From two mid-trot roots (paper's tree, M = 5) the plan is within 2 % of the best trot-like
-    sequence under the exact objective."""
+    From two mid-trot roots (paper's tree, M = 30: the planner the next test compiles) the plan
+    is within 2 % of the best trot-like sequence under the exact objective (1.00–1.015 over
+    seeds)."""
     from mcts_gait import bench_objective
     setup = MPCSetup()
-    config = search.PlannerConfig(rollouts=5, final_plan="best_rollout")
+    config = search.PlannerConfig(rollouts=30, final_plan="best_rollout")
     for seed, (name, root) in enumerate(bench_objective.roots(setup)[:3]):
         if seed == 0:
             continue                                                 # walking 0.12, 0.20
