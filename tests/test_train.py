@@ -151,8 +151,10 @@ def test_the_shipped_value_function_loads_and_fits_the_planner():
     model, meta = load(VALUE_FUNCTION)
     depth = PlannerConfig().depth
     assert meta["depth_limit"] == depth
-    assert meta["architecture"] == {"features": value.feature_size(depth), "hidden": 512,
-                                    "layers": 3, "dropout": 0.1}
-    load(VALUE_FUNCTION, "vf")                 # a checkpoint without a model kind is a VF
+    architecture = dict(meta["architecture"])
+    assert architecture.pop("model", "vf") == "vf"      # (checkpoints before the AP: no kind)
+    assert architecture == {"features": value.feature_size(depth), "hidden": 512, "layers": 3,
+                            "dropout": 0.1}
+    load(VALUE_FUNCTION, "vf")
     features = jnp.zeros((3, value.feature_size(depth)))
     assert np.isfinite(np.asarray(model(features))).all()
