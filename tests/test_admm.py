@@ -234,3 +234,41 @@ def test_jit_and_vmap_compatible():
     for other in (jitted, mapped):
         np.testing.assert_allclose(other.x, direct.x, rtol=1e-5, atol=1e-5)
         np.testing.assert_array_equal(other.status, direct.status)
+
+
+_BLAS_THREADS = """
+import ctypes, glob, os, sys
+if sys.argv[1] == "with":
+    import mpc_jax  # noqa: F401
+import jax.numpy as jnp
+import scipy
+jnp.linalg.cholesky(jnp.eye(3)).block_until_ready()   # jaxlib loads scipy's LAPACK now
+libraries = glob.glob(os.path.join(os.path.dirname(scipy.__file__), os.pardir, "scipy.libs",
+                                   "*openblas*"))
+try:
+    print(ctypes.CDLL(libraries[0]).scipy_openblas_get_num_threads())
+except (IndexError, AttributeError, OSError):
+    print("unknown")
+"""
+
+
+def test_the_package_keeps_jaxlibs_blas_on_one_thread():
+    """jaxlib's CPU Cholesky and triangular solves run on scipy's OpenBLAS, whose spinning worker
+    threads slowed the solver 1.7x on two cores; importing mpc_jax first leaves it one thread
+    (and without the import it has more, where the machine has more than one core)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+
+    def threads(mode):
+        return subprocess.run([sys.executable, "-c", _BLAS_THREADS, mode], env=env, check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    with_package = threads("with")
+    if with_package == "unknown":
+        pytest.skip("this scipy build does not expose its OpenBLAS thread count")
+    assert with_package == "1"
+    if (os.cpu_count() or 1) > 1:
+        assert int(threads("without")) > 1
