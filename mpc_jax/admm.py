@@ -49,6 +49,7 @@ INFINITY = 1e20           # bounds at or beyond this magnitude are infinite
 MIN_SCALING = 1e-4
 MAX_SCALING = 1e4
 DIVISION_TOL = 1e-30
+MIN_TAIL = 8              # a tail of fewer problems is not split off again (launch-bound)
 
 
 class Status:
@@ -88,8 +89,9 @@ class Settings:
       check_termination: iterations between residual checks.
       scaling: Ruiz equilibration iterations (0 switches scaling off).
       tail_fraction: once at most this fraction of a batch still runs, those problems carry on
-        as a batch of their own (0 switches this off; the results do not depend on it beyond
-        the shared ρ adaptation, which then follows the remaining problems).
+        as a batch of their own, and so on while a tail holds at least ``MIN_TAIL`` problems
+        (0 switches this off; the results do not depend on it beyond the shared ρ adaptation,
+        which then follows the remaining problems).
       unroll: unroll the iterations between checks (fewer loop launches on a GPU).
       matmul_precision: precision of the matrix products ('highest': full float32; 'default'
         lets a GPU use TF32 tensor cores, at about 1e-3 relative error per product).
@@ -739,6 +741,24 @@ def _put(tree, index, values, batch):
                         else a, tree, values)
 
 
+def _finish(problem: _Problem, loop: _Loop, settings: Settings, shared: bool, batch: int,
+            first_level: bool = False) -> Solution:
+    """Runs ``loop`` to the end and returns its batch-last result. Once at most
+    ``tail_fraction`` of the batch still runs, those problems carry on as a batch of their own
+    (the batch's slowest decide how long it runs, and a smaller batch costs less per
+    iteration), and so on while a tail holds at least ``MIN_TAIL`` problems (the first tail
+    is always split off); each level is one more compiled loop."""
+    tail = int(batch * settings.tail_fraction)
+    split = 0 < tail < batch and (first_level or tail >= MIN_TAIL)
+    loop = _run(problem, loop, settings, shared, until_running=tail if split else 0)
+    result = _result(problem, loop, settings)
+    if not split:
+        return result
+    index = jnp.argsort(loop.status >= 0, stable=True)[:tail]      # the running ones first
+    sub_problem, sub_loop = _take(problem, loop, index, batch)
+    return _put(result, index, _finish(sub_problem, sub_loop, settings, shared, tail), batch)
+
+
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _solve(P, q, A, l, u, x0, y0, *, settings: Settings) -> Solution:
     with jax.default_matmul_precision(settings.matmul_precision):
@@ -771,14 +791,5 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     loop = _Loop(_Iterate(xs, v0), rho, kkt_inv, status0,
                  jnp.zeros(batch, jnp.int32), jnp.zeros((), jnp.int32))
 
-    # Once few problems still run, carry on with those alone (the batch's slowest decide how
-    # long a batch runs, and a smaller batch costs less per iteration).
-    tail = int(batch * settings.tail_fraction)
-    loop = _run(problem, loop, settings, shared, until_running=tail if 0 < tail < batch else 0)
-    result = _result(problem, loop, settings)
-    if 0 < tail < batch:
-        index = jnp.argsort(loop.status >= 0, stable=True)[:tail]    # the running ones first
-        sub_problem, sub_loop = _take(problem, loop, index, batch)
-        sub_loop = _run(sub_problem, sub_loop, settings, shared, until_running=0)
-        result = _put(result, index, _result(sub_problem, sub_loop, settings), batch)
+    result = _finish(problem, loop, settings, shared, batch, first_level=True)
     return jax.tree.map(lambda a: a.T, result)

@@ -172,6 +172,25 @@ def test_batched_mode_equals_unbatched_and_shared_mode_meets_tolerances():
     assert grid.x.shape == (2, 3, 6) and grid.status.shape == (2, 3)
 
 
+def test_tail_batches_at_every_level_return_what_the_whole_batch_would():
+    """512 shared-mode problems: the slowest 64, then the slowest 8 of those, run as batches of
+    their own (two tail levels); with ρ fixed every problem's iterations and solution are those
+    of the batch run to the end without tails."""
+    rng = np.random.default_rng(10)
+    P, _, A, l, u = random_feasible_qp(rng, 6, 5)
+    q = rng.normal(size=(512, 6)) * rng.uniform(0.1, 30.0, size=(512, 1))
+    settings = dict(adaptive_rho=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=5000)
+    with jax.enable_x64(True):
+        whole = admm.solve(P, q, A, l, u, tail_fraction=0.0, **settings)
+        tails = admm.solve(P, q, A, l, u, tail_fraction=0.125, **settings)
+    iterations = np.asarray(whole.iterations)
+    assert np.all(np.asarray(whole.status) == admm.Status.SOLVED)
+    assert np.sort(iterations)[-8] > np.sort(iterations)[-64] > np.median(iterations)
+    np.testing.assert_array_equal(tails.iterations, iterations)
+    np.testing.assert_array_equal(tails.status, whole.status)
+    np.testing.assert_allclose(tails.x, whole.x, rtol=1e-9, atol=1e-9)
+
+
 def test_block_diagonal_constraints_match_dense():
     rng = np.random.default_rng(6)
     k, r, c = 4, 3, 2
