@@ -14,7 +14,7 @@ from mpc_jax.robot import RobotParams
 
 # The solver settings the MPC QPs are tuned for (ρ after scaling; see the README's Performance
 # section for the measurements behind it).
-MPC_SOLVER = admm.Settings(rho=3e-6, check_termination=10, adaptive_rho_interval=20)
+MPC_SOLVER = admm.Settings(rho=3e-6, check_termination=10, adaptive_rho_interval=10)
 
 
 @dataclasses.dataclass(frozen=True)

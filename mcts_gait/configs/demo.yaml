@@ -10,7 +10,7 @@ mpc:
 solver:
   rho: 3.0e-6
   check_termination: 10
-  adaptive_rho_interval: 20
+  adaptive_rho_interval: 10
   max_iter: 200                    # a warm-started control-loop solve needs far fewer
 
 planner:

@@ -32,7 +32,7 @@ solver:                            # mpc_jax.admm.Settings (OSQP's names)
   sigma: 1.0e-6
   alpha: 1.6
   adaptive_rho: true
-  adaptive_rho_interval: 20
+  adaptive_rho_interval: 10
   check_termination: 10
   scaling: 10
   tail_fraction: 0.125
