@@ -20,6 +20,9 @@ from tests.test_planner import CONFIG, SETUP, roots, swing_count
 REFERENCE = np.load(os.path.join(os.path.dirname(__file__), "data",
                                  "search_reference_trees.npz"))
 BEFORE = dataclasses.replace(CONFIG, rollout_max_swing_legs=4)   # the fixture's rollout policy
+# … and its solver: ρ adapted every 20 iterations (the MPC's setting until 2026-12-13).
+REFERENCE_SETUP = dataclasses.replace(SETUP, solver=dataclasses.replace(SETUP.solver,
+                                                                        adaptive_rho_interval=20))
 CASES = {
     "rollouts": (dataclasses.replace(BEFORE, rollouts=6), None, None),
     "parallel": (dataclasses.replace(BEFORE, rollouts=6, parallel_expansions=2, capacity=80),
@@ -34,7 +37,8 @@ def test_the_evaluators_give_the_trees_of_the_search_before_the_split(name):
     config, params, value_fn = CASES[name]
     params = None if params is None else jnp.float32(params)
     result = search.plan(jax.random.key(7), roots(1, seed=3)[0], params, config=config,
-                         setup=SETUP, evaluator=evaluators.for_planner(config, SETUP, value_fn))
+                         setup=REFERENCE_SETUP,
+                         evaluator=evaluators.for_planner(config, REFERENCE_SETUP, value_fn))
     tree = jax.tree.map(np.asarray, result.tree)
     for field in ("parent", "action", "visits", "completion"):
         np.testing.assert_array_equal(getattr(tree, field), REFERENCE[f"{name}.{field}"],
