@@ -167,53 +167,105 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
             "setup_share": setup_time / total}
 
 
-def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
-    """One batch solved in float32 on each platform at hand (the device, and the CPU) and in
-    float64 on the device (and, on a GPU, with the solver's products on TF32 tensor cores):
-    iterations, solved fraction and the tracking cost's difference to float64's. Separates the
-    device's arithmetic from the algorithm."""
-    qps = rollout_qps(setup, batch, seed)
-    settings = dataclasses.asdict(setup.solver)
-
-    def solve_cost(qp, precision=settings["matmul_precision"]):
-        solution = admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u,
-                              **dict(settings, matmul_precision=precision))
-        return qp.cost(solution.x), solution.iterations, solution.status
-
-    def row(name, result, reference):
-        cost, iterations, status = (np.asarray(a) for a in result)
-        difference = np.abs(cost - reference) / np.abs(reference)
-        return {"run": name, "iterations_median": float(np.median(iterations)),
-                "iterations_max": int(iterations.max()),
-                "solved_fraction": float(np.mean(status == admm.Status.SOLVED)),
-                "cost_difference_to_float64_median": float(np.median(difference)),
-                "cost_difference_to_float64_max": float(difference.max())}
-
+def _float64_costs(qps, settings: dict) -> np.ndarray:
+    """P̃ of a float64 solve of the same QPs on the default device (the reference)."""
     host = np.asarray
     with jax.enable_x64(True):
         qps64 = jax.tree.map(lambda a: jnp.asarray(host(a), jnp.float64)
                              if jnp.issubdtype(a.dtype, jnp.floating) else a, qps)
-        result64 = jax.jit(solve_cost)(qps64)
-        reference = host(result64[0])
-        rows = [row(f"{jax.devices()[0].platform} float64", result64, reference)]
+        solution = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))(
+            qps64)
+        return host(qps64.cost(solution.x)), solution
+
+
+def _accuracy_row(name: str, costs, iterations, status, reference) -> dict:
+    costs, iterations, status = (np.asarray(a) for a in (costs, iterations, status))
+    difference = np.abs(costs - reference) / np.abs(reference)
+    return {"run": name, "iterations_median": float(np.median(iterations)),
+            "iterations_max": int(iterations.max()),
+            "solved_fraction": float(np.mean(status == admm.Status.SOLVED)),
+            "cost_difference_to_float64_median": float(np.median(difference)),
+            "cost_difference_to_float64_max": float(difference.max())}
+
+
+def _print_accuracy(row: dict, label: str) -> None:
+    print(f"  {label:<30} iterations median {row['iterations_median']:.0f} max "
+          f"{row['iterations_max']:>5}, solved {100 * row['solved_fraction']:6.2f} %, P̃ vs "
+          f"float64 median {100 * row['cost_difference_to_float64_median']:.3f} % max "
+          f"{100 * row['cost_difference_to_float64_max']:.2f} %", flush=True)
+
+
+def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
+    """One batch solved in float32 on each platform at hand (the device, and the CPU) and in
+    float64 on the device: iterations, solved fraction and the tracking cost's difference to
+    float64's. Separates the device's arithmetic from the algorithm."""
+    qps = rollout_qps(setup, batch, seed)
+    settings = dataclasses.asdict(setup.solver)
+    reference, solution64 = _float64_costs(qps, settings)
+    rows = [_accuracy_row(f"{jax.devices()[0].platform} float64", reference,
+                          solution64.iterations, solution64.status, reference)]
     devices = [jax.devices()[0]]
     try:
         if jax.devices()[0].platform != "cpu":
             devices.append(jax.devices("cpu")[0])
     except RuntimeError:
         pass
+    solve = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
     for device in devices:
-        result = jax.jit(solve_cost)(jax.device_put(qps, device))
-        rows.append(row(f"{device.platform} float32", result, reference))
-    if devices[0].platform == "gpu":       # the solver's products on TF32 tensor cores
-        result = jax.jit(functools.partial(solve_cost, precision="default"))(qps)
-        rows.append(row("gpu TF32", result, reference))
-    for r in rows:
-        print(f"  {r['run']:<14} iterations median {r['iterations_median']:.0f} max "
-              f"{r['iterations_max']:>5}, solved {100 * r['solved_fraction']:6.2f} %, P̃ vs "
-              f"float64 median {100 * r['cost_difference_to_float64_median']:.3f} % max "
-              f"{100 * r['cost_difference_to_float64_max']:.2f} %", flush=True)
+        on_device = jax.device_put(qps, device)
+        solution = solve(on_device)
+        rows.append(_accuracy_row(f"{device.platform} float32", on_device.cost(solution.x),
+                                  solution.iterations, solution.status, reference))
+    for row in rows:
+        _print_accuracy(row, row["run"])
     return rows
+
+
+# Products the sweep tries on a GPU: TF32 tensor cores, and the multi-pass tensor-core
+# algorithms that recover (nearly) float32 accuracy from bfloat16 or TF32 passes.
+GPU_PRECISIONS = ("highest", "default", "BF16_BF16_F32_X3", "BF16_BF16_F32_X6",
+                  "TF32_TF32_F32_X3")
+
+
+def precision_sweep(setup: MPCSetup, batches=(1920, 122880),
+                    precisions=GPU_PRECISIONS, repeats: int = 5, seed: int = 0,
+                    compared: int = 7680) -> list[dict]:
+    """The solver with each matmul precision (``admm.Settings.matmul_precision``) on the same
+    rollout QPs: QP/s, solve time, iterations, solved fraction and P̃'s difference to a float64
+    solve (of the first ``compared`` QPs). A precision the device rejects gets a row with its
+    error instead of figures."""
+    settings = dataclasses.asdict(setup.solver)
+    rows = []
+    for batch in batches:
+        qps = rollout_qps(setup, batch, seed)
+        count = min(batch, compared)
+        reference = _float64_costs(_first(qps, count), settings)[0]
+        for precision in precisions:
+            solve = jax.jit(lambda qp, p=precision: admm.solve(
+                qp.P, qp.q, qp.A, qp.l, qp.u, **dict(settings, matmul_precision=p)))
+            try:
+                seconds = median_time(solve, qps, repeats=repeats)
+            except Exception as err:      # noqa: BLE001 - an unsupported algorithm: say which
+                rows.append({"batch": batch, "precision": precision, "error": str(err)[:300]})
+                print(f"  batch {batch:>6} {precision:<18} not supported: {str(err)[:120]}",
+                      flush=True)
+                continue
+            solution = solve(qps)
+            row = _accuracy_row(precision, np.asarray(qps.cost(solution.x))[:count],
+                                np.asarray(solution.iterations),
+                                np.asarray(solution.status), reference)
+            row.update(batch=batch, precision=precision, solve_ms=1e3 * seconds,
+                       qps_per_s=batch / seconds)
+            rows.append(row)
+            _print_accuracy(row, f"batch {batch:>6} {precision:<18} {batch / seconds:>10,.0f} "
+                                 "QP/s")
+    return rows
+
+
+def _first(qps: condensed.QP, count: int) -> condensed.QP:
+    """The first ``count`` QPs of a batch of shared-P QPs (P and A stay as they are)."""
+    return qps._replace(q=qps.q[:count], l=qps.l[:count], u=qps.u[:count],
+                        constant=qps.constant[:count], offset=qps.offset[:count])
 
 
 def dense_constraints(setup: MPCSetup, batch: int = 1920, repeats: int = 5,
@@ -409,6 +461,9 @@ def main(args) -> None:
         report["dense_constraints"] = dense_constraints(setup, repeats=args.repeats)
     if args.warm_start:
         report["warm_start"] = warm_start(setup, repeats=args.repeats)
+    if args.precisions:
+        report["precision_sweep"] = precision_sweep(setup, tuple(args.batch),
+                                                    tuple(args.precisions), args.repeats)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

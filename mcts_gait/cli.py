@@ -88,6 +88,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="also: batch 1920 with A dense (under jit, numpy) and block-diagonal")
     qp.add_argument("--warm-start", action="store_true",
                     help="also: one expansion's rollouts cold and warm-started from the parent")
+    qp.add_argument("--precisions", nargs="+", metavar="NAME",
+                    help="also: the batches solved with each matmul precision (solver."
+                         "matmul_precision: highest, default, or a jax.lax.DotAlgorithmPreset "
+                         "name such as BF16_BF16_F32_X3), P̃ against a float64 solve")
     planner = which.add_parser("planner", help="MCTS plan times: vanilla, M=5, hybrid")
     _device_argument(planner)
     planner.add_argument("--json", metavar="PATH", help="write the figures as JSON")
@@ -527,6 +531,12 @@ def _dispatch(args) -> int:
             check_output_folder(args.out)
         if args.benchmark in ("planner", "all"):
             _check_networks(args)
+        if getattr(args, "precisions", None):
+            from mpc_jax.admm import MATMUL_PRECISIONS
+            unknown = [p for p in args.precisions if p not in MATMUL_PRECISIONS]
+            if unknown:
+                raise UsageError(f"--precisions: unknown {', '.join(unknown)} (one of "
+                                 f"{', '.join(MATMUL_PRECISIONS)})")
         with exit_on_interrupt(f"during bench {args.benchmark}"):
             if args.benchmark == "qp":
                 from mcts_gait import bench_qp

@@ -50,6 +50,9 @@ MIN_SCALING = 1e-4
 MAX_SCALING = 1e4
 DIVISION_TOL = 1e-30
 MIN_TAIL = 8              # a tail of fewer problems is not split off again (launch-bound)
+# Values of Settings.matmul_precision: JAX's precision levels and its dot-algorithm presets.
+MATMUL_PRECISIONS = ("default", "high", "highest",
+                     *(p.name for p in jax.lax.DotAlgorithmPreset if p.name != "DEFAULT"))
 
 
 class Status:
@@ -93,8 +96,11 @@ class Settings:
         (0 switches this off; the results do not depend on it beyond the shared ρ adaptation,
         which then follows the remaining problems).
       unroll: unroll the iterations between checks (fewer loop launches on a GPU).
-      matmul_precision: precision of the matrix products ('highest': full float32; 'default'
-        lets a GPU use TF32 tensor cores, at about 1e-3 relative error per product).
+      matmul_precision: precision of the matrix products: 'highest' (full float32), 'default'
+        (on a GPU, TF32 tensor cores: about 1e-3 relative error per product), 'high', or the
+        name of a ``jax.lax.DotAlgorithmPreset`` that the device supports, e.g. on a GPU
+        'BF16_BF16_F32_X3' (three bfloat16 tensor-core passes, about 1e-5), 'BF16_BF16_F32_X6'
+        or 'TF32_TF32_F32_X3' (about float32's accuracy, on tensor cores).
     """
 
     eps_abs: float = 1e-3
@@ -131,8 +137,9 @@ class Settings:
             raise ValueError(f"scaling must be non-negative, got {self.scaling}")
         if not 0.0 <= self.tail_fraction < 1.0:
             raise ValueError(f"tail_fraction must lie in [0, 1), got {self.tail_fraction}")
-        if self.matmul_precision not in ("default", "high", "highest"):
-            raise ValueError("matmul_precision must be 'default', 'high' or 'highest', got "
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError("matmul_precision must be 'default', 'high', 'highest' or a "
+                             "jax.lax.DotAlgorithmPreset name (e.g. 'BF16_BF16_F32_X3'), got "
                              f"{self.matmul_precision!r}")
 
 

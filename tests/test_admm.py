@@ -149,6 +149,23 @@ def test_shape_errors_are_explicit():
         admm.solve(P, np.zeros((2, 3)), A, np.zeros((3,) + l.shape) - 1, u)
     with pytest.raises(ValueError, match="alpha"):
         admm.solve(P, q, A, l, u, alpha=2.5)
+    with pytest.raises(ValueError, match="matmul_precision must be .*DotAlgorithmPreset"):
+        admm.solve(P, q, A, l, u, matmul_precision="BF16_X3")
+
+
+def test_a_dot_algorithm_preset_runs_the_products_it_names():
+    """'F32_F32_F32' names full float32 products: the solve is 'highest''s; a preset the
+    platform lacks is an error from JAX, not a silent fallback."""
+    rng = np.random.default_rng(3)
+    P, q, A, l, u = (a.astype(np.float32) for a in stack(
+        [random_feasible_qp(rng, 10, 14) for _ in range(8)]))
+    highest = admm.solve(P, q, A, l, u, matmul_precision="highest")
+    preset = admm.solve(P, q, A, l, u, matmul_precision="F32_F32_F32")
+    np.testing.assert_allclose(np.asarray(preset.x), np.asarray(highest.x), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(preset.iterations), np.asarray(highest.iterations))
+    if jax.devices()[0].platform == "cpu":
+        with pytest.raises(Exception, match="TF32_TF32_F32_X3"):
+            admm.solve(P, q, A, l, u, matmul_precision="TF32_TF32_F32_X3")
 
 
 def test_batched_mode_equals_unbatched_and_shared_mode_meets_tolerances():

@@ -69,6 +69,7 @@ BAD_INPUTS = [
     (["bench", "qp", "--batch", "0"], "--batch: must be at least 1, got 0"),
     (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
     (["bench", "qp", "--config", "{binary}"], "not a YAML text file"),
+    (["bench", "qp", "--precisions", "BF16_X3"], "--precisions: unknown BF16_X3 (one of default"),
     (["bench", "planner", "--budget", "0"], "--budget: must be positive"),
     (["bench", "planner", "--cases", "e"], "case e (the action policy) needs --policy"),
     (["bench", "planner", "--cases", "e", "--policy", "{vf}"], "holds a value function, not"),
