@@ -223,6 +223,11 @@ def _parser() -> argparse.ArgumentParser:
                             help="value function of the learned planners (default: shipped)")
     experiment.add_argument("--policy", metavar="DIR",
                             help="action-policy checkpoint (adds the AP to 'learned')")
+    experiment.add_argument("--ood-value-function", metavar="DIR",
+                            help="a value function trained without pushes: adds 'learned''s "
+                                 "out-of-distribution settings hybrid-ood and vf-ood")
+    experiment.add_argument("--ood-policy", metavar="DIR",
+                            help="an action policy trained without pushes (adds ap-ood)")
     experiment.add_argument("--set", action="append", metavar="KEY=VALUE",
                             help="config override passed to every run")
     experiment.add_argument("--pushes", type=_positive_int, metavar="N",

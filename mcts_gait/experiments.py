@@ -115,14 +115,19 @@ def replanning(quick: bool, networks: dict) -> list[Setting]:
 
 def learned(quick: bool, networks: dict) -> list[Setting]:
     """Fig. 7: vanilla against the value function alone, the action policy and the hybrid, in
-    distribution (the networks given; the paper also tests networks trained without pushes:
-    pass those with --value-function/--policy for the out-of-distribution rows)."""
-    vf = networks.get("vf") or VALUE_FUNCTION
-    settings = [_vanilla("vanilla", 5 if quick else 120),
-                Setting("hybrid", "hybrid", columns={"M": 5}, checkpoint=vf),
-                Setting("vf", "vf", columns={"M": 0}, checkpoint=vf)]
-    if networks.get("ap"):
-        settings.append(Setting("ap", "ap", columns={"M": 0}, checkpoint=networks["ap"]))
+    distribution (networks trained on data with pushes: ``vf``, default the shipped one, and
+    ``ap``) and, where given, out of it (``vf_ood``, ``ap_ood``: trained without pushes; the
+    settings ``hybrid-ood``, ``vf-ood``, ``ap-ood``), all tested on the pushed protocol."""
+    settings = [_vanilla("vanilla", 5 if quick else 120)]
+    for suffix, value, policy in (
+            ("", networks.get("vf") or VALUE_FUNCTION, networks.get("ap")),
+            ("-ood", networks.get("vf_ood"), networks.get("ap_ood"))):
+        if value:
+            settings += [Setting(f"hybrid{suffix}", "hybrid", columns={"M": 5},
+                                 checkpoint=value),
+                         Setting(f"vf{suffix}", "vf", columns={"M": 0}, checkpoint=value)]
+        if policy:
+            settings.append(Setting(f"ap{suffix}", "ap", columns={"M": 0}, checkpoint=policy))
     return settings
 
 
@@ -288,7 +293,8 @@ def write(out: str, name: str, summary: dict, runs: dict) -> None:
 
 
 def main(args) -> int:
-    networks = {"vf": args.value_function, "ap": args.policy}
+    networks = {"vf": args.value_function, "ap": args.policy,
+                "vf_ood": args.ood_value_function, "ap_ood": args.ood_policy}
     protocol = QUICK if args.quick else PAPER
     if args.pushes:
         protocol = dataclasses.replace(protocol, pushes_per_phase=args.pushes)

@@ -91,16 +91,20 @@ def comparison(name: str, summary: dict) -> list[dict]:
     elif name in ("learned", "eod"):
         baseline = rows.get("vanilla")
         for label, paper in PAPER[name]["increase_percent"].items():
-            if name == "learned":
-                inside, outside = paper
+            if name == "learned":     # in / out of distribution: label and label-ood
                 paper_text = " / ".join(f"{v:+d} %" if v is not None else "–"
-                                        for v in (inside, outside)) + " (ID / OD)"
+                                        for v in paper) + " (ID / OD)"
+                ours = [_increase(rows.get(key), baseline) for key in (label, f"{label}-ood")]
+                ours_text = " / ".join("–" if v is None else f"{v:+.0f} %" for v in ours)
+                ran = [key for key in (label, f"{label}-ood") if key in rows]
+                note = "not run" if not ran else f"ran: {', '.join(ran)}"
             else:
                 paper_text = f"{paper:+d} %"
-            ours = _increase(rows.get(label), baseline)
+                ours = _increase(rows.get(label), baseline)
+                ours_text = None if ours is None else f"{ours:+.0f} %"
+                note = "" if label in rows else "not run"
             out.append({"quantity": f"{label}: tracking cost vs vanilla", "paper": paper_text,
-                        "ours": None if ours is None else f"{ours:+.0f} %",
-                        "note": "" if label in rows else "not run"})
+                        "ours": ours_text, "note": note})
     else:
         for label, row in rows.items():
             out.append({"quantity": f"{label}: mean tracking cost P̃ / plan ms",
@@ -163,9 +167,10 @@ def figure(name: str, summary: dict):
         bars.tick_params(axis="x", rotation=45)
         marks = PAPER.get(name, {}).get("increase_percent", {})
         for i, label in enumerate(labels):
-            paper = marks.get(label)
-            if isinstance(paper, tuple):
-                paper = paper[0] if paper[0] is not None else paper[1]
+            outside = label.endswith("-ood")
+            paper = marks.get(label.removesuffix("-ood"))
+            if isinstance(paper, tuple):        # (in, out of distribution)
+                paper = paper[1] if outside else (paper[0] if paper[0] is not None else None)
             if paper is not None:
                 bars.annotate(f"paper {paper:+d} %", (i, values[i]), ha="center",
                               va="bottom", fontsize=7)

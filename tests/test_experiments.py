@@ -44,3 +44,15 @@ def test_every_experiment_has_quick_settings():
         quick, full = settings(True, {}), settings(False, {})
         assert 1 <= len(quick) <= len(full), name
         assert len({s.label for s in full}) == len(full), name
+
+
+def test_learned_adds_out_of_distribution_settings_for_networks_trained_without_pushes():
+    base = [s.label for s in experiments.learned(False, {})]
+    assert base == ["vanilla", "hybrid", "vf"]
+    settings = experiments.learned(False, {"ap": "ap_dir", "vf_ood": "vf_np", "ap_ood": "ap_np"})
+    assert [s.label for s in settings] == ["vanilla", "hybrid", "vf", "ap", "hybrid-ood",
+                                           "vf-ood", "ap-ood"]
+    by_label = {s.label: s for s in settings}
+    assert by_label["hybrid-ood"].checkpoint == by_label["vf-ood"].checkpoint == "vf_np"
+    assert by_label["ap-ood"].checkpoint == "ap_np" and by_label["ap"].checkpoint == "ap_dir"
+    assert by_label["hybrid"].checkpoint == experiments.VALUE_FUNCTION

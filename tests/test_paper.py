@@ -14,11 +14,14 @@ def _row(setting, cost, **extra):
 
 
 def test_learned_rows_give_the_increase_over_vanilla_beside_the_papers():
-    summary = {"rows": [_row("vanilla", 2.0), _row("hybrid", 2.5), _row("vf", 6.0)]}
+    summary = {"rows": [_row("vanilla", 2.0), _row("hybrid", 2.5), _row("vf", 6.0),
+                        _row("vf-ood", 3.0)]}
     rows = {r["quantity"].split(":")[0]: r for r in paper.comparison("learned", summary)}
-    assert rows["hybrid"]["ours"] == "+25 %" and rows["vf"]["ours"] == "+200 %"
+    # in / out of distribution: (2.5 / 2 − 1) = +25 %; 6 / 2 → +200 %; 3 / 2 → +50 %
+    assert rows["hybrid"]["ours"] == "+25 % / –" and rows["vf"]["ours"] == "+200 % / +50 %"
     assert rows["vf"]["paper"] == "+11 % / +195 % (ID / OD)"
-    assert rows["ap"]["ours"] is None and rows["ap"]["note"] == "not run"
+    assert rows["vf"]["note"] == "ran: vf, vf-ood"
+    assert rows["ap"]["ours"] == "– / –" and rows["ap"]["note"] == "not run"
     table = paper.markdown(paper.comparison("learned", summary))
     assert table.splitlines()[0] == "| quantity | paper | ours | note |"
 
