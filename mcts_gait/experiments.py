@@ -12,7 +12,8 @@ setting), ``NAME.json`` (every run's metrics) and ``NAME.png``.
 
 Vanilla planners run in the capped loop (the simulation waits for each plan: not real time);
 learned planners under the 80 ms budget. ``--quick`` shrinks every experiment (one push at two
-swing phases, fewer settings, small M) to minutes on a 2-core CPU.
+swing phases, fewer settings, small M) to minutes on a 2-core CPU. ``eod`` walks up a slope
+without pushes, one run per setting (``PROTOCOL_CHANGES``).
 """
 
 from __future__ import annotations
@@ -132,8 +133,9 @@ def learned(quick: bool, networks: dict) -> list[Setting]:
 
 
 def eod(quick: bool, networks: dict) -> list[Setting]:
-    """Fig. 8: out of the data's distribution — 0.6 m/s up a slope — vanilla, the value
-    function alone and the hybrid with 5 … 40 rollouts."""
+    """Fig. 8: out of the data's distribution — 0.6 m/s up a slope, no pushes
+    (``PROTOCOL_CHANGES``) — vanilla, the value function alone and the hybrid with 5 … 40
+    rollouts."""
     slope = ("terrain.kind=slope", "terrain.slope=0.1", "sim.forward=0.6")
     vf = networks.get("vf") or VALUE_FUNCTION
     hybrid = (5,) if quick else (5, 10, 20, 40)
@@ -154,6 +156,16 @@ EXPERIMENTS: dict[str, Callable[[bool, dict], list[Setting]]] = {
     "discretisation": discretisation, "horizon": horizon, "replanning": replanning,
     "learned": learned, "eod": eod, "periodic": periodic}
 
+# Where an experiment's protocol is not the pushed walk: the paper's EOD scenario (Fig. 8) walks
+# up the slope "without exerting external disturbance forces" — one run per setting (with no
+# push the swing phases would give the same run), as long as the protocol's pushed runs.
+PROTOCOL_CHANGES: dict[str, dict] = {"eod": {"push_force": 0.0, "swing_phases": (0.0,)}}
+
+
+def protocol_for(name: str, protocol: Protocol) -> Protocol:
+    """The protocol experiment ``name`` runs on, given the pushed walk's."""
+    return dataclasses.replace(protocol, **PROTOCOL_CHANGES.get(name, {}))
+
 
 def run_folder(out: str, name: str, setting: Setting, phase: float) -> str:
     return os.path.join(out, name, setting.label, f"phase-{round(100 * phase):02d}")
@@ -169,7 +181,7 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
     unknown); the summary still holds every setting's finished runs. ``device``: each run's
     JAX platform ('cpu', 'gpu'; default: JAX's choice).
     """
-    protocol = protocol or (QUICK if quick else PAPER)
+    protocol = protocol_for(name, protocol or (QUICK if quick else PAPER))
     settings = EXPERIMENTS[name](quick, networks or {})
     labels = [setting.label for setting in settings]
     unknown = sorted(set(only or ()) - set(labels))
@@ -189,9 +201,11 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
                 folder, setting.planner, items, protocol.duration, setting.checkpoint,
                 device=device), folder))
     chosen = len(only) if only else len(settings)
+    pushes = (f"{protocol.pushes_per_phase} push(es) each" if protocol.push_force else
+              f"no pushes, {protocol.duration:g} s each")
     total = chosen * len(protocol.swing_phases)
     print(f"experiment {name}: {chosen} settings × {len(protocol.swing_phases)} swing "
-          f"phases, {protocol.pushes_per_phase} push(es) each; {total - len(commands)} of "
+          f"phases, {pushes}; {total - len(commands)} of "
           f"{total} runs already done; {jobs} at a time → {os.path.join(out, name)}",
           flush=True)
     failed = run_all(commands, jobs)

@@ -56,3 +56,12 @@ def test_learned_adds_out_of_distribution_settings_for_networks_trained_without_
     assert by_label["hybrid-ood"].checkpoint == by_label["vf-ood"].checkpoint == "vf_np"
     assert by_label["ap-ood"].checkpoint == "ap_np" and by_label["ap"].checkpoint == "ap_dir"
     assert by_label["hybrid"].checkpoint == experiments.VALUE_FUNCTION
+
+
+def test_eod_walks_up_the_slope_without_pushes_in_one_run_per_setting():
+    paper = experiments.protocol_for("eod", experiments.PAPER)
+    assert paper.swing_phases == (0.0,) and "sim.push.force=0.0" in paper.overrides(0.0)
+    assert paper.duration == experiments.PAPER.duration           # as long as a pushed run
+    assert experiments.protocol_for("learned", experiments.PAPER) == experiments.PAPER
+    slope = experiments.eod(False, {})[0].overrides
+    assert "terrain.kind=slope" in slope and "sim.forward=0.6" in slope
