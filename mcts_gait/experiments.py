@@ -167,6 +167,37 @@ def protocol_for(name: str, protocol: Protocol) -> Protocol:
     return dataclasses.replace(protocol, **PROTOCOL_CHANGES.get(name, {}))
 
 
+# Wall minutes of one 33.5 s run (10 pushes) measured on the 2-core Intel Xeon, two runs at a
+# time (2026-12-13): vanilla M = 5 and M = 120 (dt 0.08 s, horizon 0.64 s, 12.5 Hz), the trots,
+# the learned planners (bounded by their 80 ms budget).
+MEASURED_RUN_MINUTES = {"mcts-M5": 3.6, "mcts-M120": 36.2, "trot": 2.2, "learned": 1.8}
+MEASURED_RUN_SECONDS = 33.5
+# One GPU: a vanilla plan ≈ 0.1 s at any M ≤ 120 (latency-bound, `bench planner` on an H100 /
+# H200) and the control loop's MPC solve ≈ 3 ms at 250 Hz, plus ≈ 1 min compiling per run.
+GPU_PLAN_SECONDS, GPU_MPC_SECONDS, GPU_COMPILE_MINUTES = 0.1, 0.003, 1.0
+
+
+def expected_minutes(setting: Setting, protocol: Protocol, device: str = "cpu") -> float:
+    """Rough wall minutes of one run of ``setting`` on the protocol: scaled from the runs
+    measured on the 2-core CPU (vanilla: linear in M between 5 and 120, × tree depth / 8,
+    × replanning rate / 12.5 Hz), or on a GPU from the planner's and the MPC's latencies."""
+    length = protocol.duration / MEASURED_RUN_SECONDS
+    if setting.planner == "trot":
+        return MEASURED_RUN_MINUTES["trot"] * length
+    if setting.planner != "mcts":
+        return MEASURED_RUN_MINUTES["learned"] * length
+    columns = setting.columns
+    replan = columns.get("replan_hz", 12.5) / 12.5
+    if device == "gpu":
+        plans = protocol.duration * 12.5 * replan
+        return GPU_COMPILE_MINUTES + (plans * GPU_PLAN_SECONDS
+                                      + protocol.duration * 250 * GPU_MPC_SECONDS) / 60
+    low, high = MEASURED_RUN_MINUTES["mcts-M5"], MEASURED_RUN_MINUTES["mcts-M120"]
+    per_rollout = (high - low) / 115
+    depth = columns.get("horizon", 0.64) / columns.get("dt", 0.08) / 8
+    return (low + per_rollout * (columns.get("M", 120) - 5)) * depth * replan * length
+
+
 def run_folder(out: str, name: str, setting: Setting, phase: float) -> str:
     return os.path.join(out, name, setting.label, f"phase-{round(100 * phase):02d}")
 
@@ -208,6 +239,17 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
           f"phases, {pushes}; {total - len(commands)} of "
           f"{total} runs already done; {jobs} at a time → {os.path.join(out, name)}",
           flush=True)
+    if commands:
+        runs_left = [(setting, sum(1 for label, _, _ in commands
+                                   if label.rsplit(" phase ", 1)[0] == setting.label))
+                     for setting in settings]
+        cpu_hours = sum(n * expected_minutes(s, protocol) for s, n in runs_left) / 60 / jobs
+        vanilla = [(s, n) for s, n in runs_left if s.planner == "mcts" and n]
+        gpu = sum(n * expected_minutes(s, protocol, "gpu") for s, n in vanilla)
+        print(f"expected (rough, from runs measured on a 2-core CPU): ≈ {cpu_hours:.1f} h with "
+              f"--jobs {jobs}" + (f"; its vanilla runs with --device gpu ≈ {gpu:.0f} GPU-min "
+                                  "(estimated from the planner's latency)" if vanilla else ""),
+              flush=True)
     failed = run_all(commands, jobs)
     rows, runs = [], {}
     for setting in settings:

@@ -1,7 +1,10 @@
 """The experiments' runner on a shrunken protocol: one push per setting, runs resumed."""
 
 import csv
+import dataclasses
 import os
+
+import pytest
 
 from mcts_gait import experiments
 
@@ -65,3 +68,19 @@ def test_eod_walks_up_the_slope_without_pushes_in_one_run_per_setting():
     assert experiments.protocol_for("learned", experiments.PAPER) == experiments.PAPER
     slope = experiments.eod(False, {})[0].overrides
     assert "terrain.kind=slope" in slope and "sim.forward=0.6" in slope
+
+
+def test_expected_minutes_scale_the_measured_runs_by_hand():
+    paper = experiments.PAPER                                    # 33.5 s runs, as measured
+    vanilla = experiments.discretisation(False, {})
+    by_label = {s.label: s for s in vanilla}
+    minutes = experiments.expected_minutes
+    assert minutes(by_label["dt0.08-M120"], paper) == pytest.approx(36.2)
+    assert minutes(by_label["dt0.08-M5"], paper) == pytest.approx(3.6)
+    assert minutes(by_label["dt0.04-M120"], paper) == pytest.approx(72.4)   # 16-step tree
+    trot = experiments.periodic(False, {})[1]
+    assert minutes(trot, dataclasses.replace(paper, pushes_per_phase=4)) == pytest.approx(
+        2.2 * 15.5 / 33.5)
+    # GPU: 1 min compiling + (419 plans × 0.1 s + 8,375 MPC solves × 3 ms) / 60
+    assert minutes(by_label["dt0.08-M120"], paper, "gpu") == pytest.approx(
+        1 + (33.5 * 12.5 * 0.1 + 33.5 * 250 * 0.003) / 60)
