@@ -66,6 +66,12 @@ def rollout_qps(setup: MPCSetup, batch: int, seed: int = 0) -> condensed.QP:
         problem, schedules)
 
 
+def jit_solve(settings: dict):
+    """``admm.solve`` of a :class:`condensed.QP` with ``settings`` (a dict of
+    ``admm.Settings``), jitted."""
+    return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
+
+
 def median_time(fn, *args, repeats: int) -> float:
     """Median wall time [s] of ``fn(*args)`` over ``repeats`` calls, after one warm-up call."""
     jax.block_until_ready(fn(*args))
@@ -152,7 +158,7 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
     t_low, t_high = fixed(low), fixed(high)
     per_iteration = max(t_high - t_low, 0.0) / (high - low)
     setup_time = max(t_low - low * per_iteration, 0.0)
-    solve = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
+    solve = jit_solve(settings)
     total = median_time(solve, qps, repeats=repeats)
     solution = solve(qps)
     iterations = np.asarray(solution.iterations)
@@ -173,8 +179,7 @@ def _float64_costs(qps, settings: dict) -> np.ndarray:
     with jax.enable_x64(True):
         qps64 = jax.tree.map(lambda a: jnp.asarray(host(a), jnp.float64)
                              if jnp.issubdtype(a.dtype, jnp.floating) else a, qps)
-        solution = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))(
-            qps64)
+        solution = jit_solve(settings)(qps64)
         return host(qps64.cost(solution.x)), solution
 
 
@@ -210,7 +215,7 @@ def numerics(setup: MPCSetup, batch: int = 1920, seed: int = 0) -> list[dict]:
             devices.append(jax.devices("cpu")[0])
     except RuntimeError:
         pass
-    solve = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
+    solve = jit_solve(settings)
     for device in devices:
         on_device = jax.device_put(qps, device)
         solution = solve(on_device)
@@ -241,8 +246,7 @@ def precision_sweep(setup: MPCSetup, batches=(1920, 122880),
         count = min(batch, compared)
         reference = _float64_costs(_first(qps, count), settings)[0]
         for precision in precisions:
-            solve = jax.jit(lambda qp, p=precision: admm.solve(
-                qp.P, qp.q, qp.A, qp.l, qp.u, **dict(settings, matmul_precision=p)))
+            solve = jit_solve(dict(settings, matmul_precision=precision))
             try:
                 seconds = median_time(solve, qps, repeats=repeats)
             except Exception as err:      # noqa: BLE001 - an unsupported algorithm: say which
@@ -392,8 +396,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
     setup = MPCSetup() if setup is None else setup
     problem, timers = walking_root(setup)
     build = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))
-    solve = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u,
-                                          **dataclasses.asdict(setup.solver)))
+    solve = jit_solve(dataclasses.asdict(setup.solver))
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "host": platform.node(),
               "jax": jax.__version__, "horizon": setup.mpc.horizon,

@@ -220,6 +220,7 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
         raise ValueError(f"experiment {name} has no setting {', '.join(unknown)}; its settings: "
                          f"{', '.join(labels)}")
     commands = []
+    cpu_minutes = gpu_minutes = 0.0          # expected, of the runs left
     for setting in settings:
         if only and setting.label not in only:
             continue
@@ -231,6 +232,9 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
             commands.append((f"{setting.label} phase {phase:g}", run_command(
                 folder, setting.planner, items, protocol.duration, setting.checkpoint,
                 device=device), folder))
+            cpu_minutes += expected_minutes(setting, protocol)
+            if setting.planner == "mcts":
+                gpu_minutes += expected_minutes(setting, protocol, "gpu")
     chosen = len(only) if only else len(settings)
     pushes = (f"{protocol.pushes_per_phase} push(es) each" if protocol.push_force else
               f"no pushes, {protocol.duration:g} s each")
@@ -240,16 +244,10 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
           f"{total} runs already done; {jobs} at a time → {os.path.join(out, name)}",
           flush=True)
     if commands:
-        runs_left = [(setting, sum(1 for label, _, _ in commands
-                                   if label.rsplit(" phase ", 1)[0] == setting.label))
-                     for setting in settings]
-        cpu_hours = sum(n * expected_minutes(s, protocol) for s, n in runs_left) / 60 / jobs
-        vanilla = [(s, n) for s, n in runs_left if s.planner == "mcts" and n]
-        gpu = sum(n * expected_minutes(s, protocol, "gpu") for s, n in vanilla)
-        print(f"expected (rough, from runs measured on a 2-core CPU): ≈ {cpu_hours:.1f} h with "
-              f"--jobs {jobs}" + (f"; its vanilla runs with --device gpu ≈ {gpu:.0f} GPU-min "
-                                  "(estimated from the planner's latency)" if vanilla else ""),
-              flush=True)
+        print(f"expected (rough, from runs measured on a 2-core CPU): ≈ "
+              f"{cpu_minutes / 60 / jobs:.1f} h with --jobs {jobs}"
+              + (f"; its vanilla runs with --device gpu ≈ {gpu_minutes:.0f} GPU-min (estimated "
+                 "from the planner's latency)" if gpu_minutes else ""), flush=True)
     failed = run_all(commands, jobs)
     rows, runs = [], {}
     for setting in settings:

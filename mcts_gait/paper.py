@@ -170,7 +170,7 @@ def figure(name: str, summary: dict):
             outside = label.endswith("-ood")
             paper = marks.get(label.removesuffix("-ood"))
             if isinstance(paper, tuple):        # (in, out of distribution)
-                paper = paper[1] if outside else (paper[0] if paper[0] is not None else None)
+                paper = paper[1] if outside else paper[0]
             if paper is not None:
                 bars.annotate(f"paper {paper:+d} %", (i, values[i]), ha="center",
                               va="bottom", fontsize=7)
