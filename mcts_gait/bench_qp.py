@@ -4,8 +4,9 @@ The scenario is one MCTS expansion's worth of rollouts from a robot trotting at 
 completions (uniform over the contacts allowed by the timing rules) of the paper's tree (dt 0.08 s,
 horizon 0.64 s) → B condensed QPs of 192 forces and 320 rows sharing P and A. For each batch size:
 our QPs/s and OSQP's on the same problems (same eps, ρ, α, σ; both cold), the ratio, the median
-tracking-cost difference to OSQP, iterations, and the error of the shared-P approximation against
-the exact per-rollout QPs. Then the control loop's single warm-started MPC solve.
+tracking-cost difference to OSQP, iterations, the error of the shared-P approximation against
+the exact per-rollout QPs, and the throughput of those exact QPs (each its own P, batched mode:
+``planner.rollout_model: exact``). Then the control loop's single warm-started MPC solve.
 """
 
 from __future__ import annotations
@@ -102,12 +103,15 @@ def _osqp_rate(qps, count: int, settings: admm.Settings):
     return count / elapsed, np.array(costs), np.array(iterations)
 
 
-def _exact_costs(problem, schedules, setup: MPCSetup):
-    """P̃ of the exact per-rollout QPs (own P: batched solve), for the given schedules."""
-    qps = jax.vmap(lambda s: condensed.build_qp(problem, s, setup.robot, setup.mpc))(schedules)
-    solution = admm.solve(qps.P, qps.q, admm.BlockDiagonal(qps.A.blocks), qps.l, qps.u,
-                          **dataclasses.asdict(setup.solver))
-    return np.asarray(qps.cost(solution.x)), np.asarray(solution.status)
+def _exact_costs(problem, schedules, setup: MPCSetup, repeats: int):
+    """(P̃, status, median solve time [s]) of the exact per-rollout QPs of the given schedules
+    (each its own P: batched mode, what ``planner.rollout_model: exact`` solves)."""
+    qps = jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))(
+        problem, schedules)
+    solve = jit_solve(dataclasses.asdict(setup.solver))
+    solution = solve(qps)
+    return (np.asarray(qps.cost(solution.x)), np.asarray(solution.status),
+            median_time(solve, qps, repeats=repeats))
 
 
 def control_loop_latency(setup: MPCSetup, ticks: int = 60) -> dict:
@@ -414,7 +418,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
           f"eps {setup.solver.eps_abs:g}/{setup.solver.eps_rel:g}, rho {setup.solver.rho:g}")
     header = (f"{'batch':>6} {'ours QP/s':>11} {'OSQP QP/s':>10} {'ratio':>7} {'build ms':>9} "
               f"{'solve ms':>9} {'iters med/max':>13} {'OSQP iters':>10} {'dP~ OSQP':>9} "
-              f"{'shared err mean/max':>20}")
+              f"{'shared err mean/max':>20} {'exact QP/s':>10}")
     print(header)
     for batch in batch_sizes:
         print(f"{batch:>6} … compiling and timing", flush=True)
@@ -429,7 +433,8 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         osqp_rate, osqp_costs, osqp_iterations = _osqp_rate(qps, count, setup.solver)
         cost_difference = np.abs(costs[:count] - osqp_costs) / np.abs(osqp_costs)
         exact = min(batch, exact_count)
-        exact_costs, exact_status = _exact_costs(problem, schedules[:exact], setup)
+        exact_costs, exact_status, exact_time = _exact_costs(problem, schedules[:exact], setup,
+                                                             repeats)
         shared_error = np.abs(costs[:exact] - exact_costs) / np.abs(exact_costs)
         row = {
             "batch": batch, "qps_per_s": batch / solve_time, "osqp_qps_per_s": osqp_rate,
@@ -446,6 +451,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
             "shared_error_max": float(np.max(shared_error)),
             "exact_compared": exact,
             "exact_solved_fraction": float(np.mean(exact_status == admm.Status.SOLVED)),
+            "exact_qps_per_s": exact / exact_time,
         }
         report["batches"].append(row)
         print(f"{batch:>6} {row['qps_per_s']:>11.0f} {osqp_rate:>10.0f} {row['ratio']:>6.1f}x "
@@ -453,8 +459,8 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
               f"{row['iterations_median']:>6.0f}/{row['iterations_max']:<6d} "
               f"{row['osqp_iterations_median']:>10.0f} "
               f"{100 * row['cost_difference_to_osqp_median']:>8.2f}% "
-              f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:.2f}%",
-              flush=True)
+              f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:<6.2f}% "
+              f"{row['exact_qps_per_s']:>10.0f}", flush=True)
     latency = control_loop_latency(setup)
     report["control_loop"] = latency
     print(f"control loop (batch 1, warm-started, build + solve): median "

@@ -107,7 +107,7 @@ def _in_smallest_bucket(sizes: list[int], count: jax.Array, branch) -> tuple[jax
 class Rollouts:
     """Scores nodes by M random completions each and one batched QP solve (the vanilla
     planner). Uses the config's ``rollouts``, ``rollout_statistic``, ``rollout_max_iter``,
-    ``child_buckets``, ``rollout_buckets``, timing rules, rollout policy
+    ``child_buckets``, ``rollout_buckets``, ``rollout_model``, timing rules, rollout policy
     (``rollout_max_swing_legs``) and swing-time cost.
 
     Only the masked-in nodes are simulated: they are packed first and their completions drawn
@@ -162,7 +162,7 @@ class Rollouts:
                 costs = simulate.rollout_costs(
                     root.problem, root.timers, rows[unique.first[:size]], unique.weight[:size],
                     self.setup, config.tree_dt, config.swing_weight,
-                    config.reference_swing_time, solver)
+                    config.reference_swing_time, solver, config.rollout_model == "shared")
                 return costs.total[jnp.minimum(unique.index, size - 1)]
             return run
 

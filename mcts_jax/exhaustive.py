@@ -7,7 +7,6 @@ plus the swing-time cost. 16^H candidates: keep H ≤ 3.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -16,7 +15,7 @@ import numpy as np
 
 from mcts_jax import contact, simulate
 from mcts_jax.search import PlannerConfig, Root, plan
-from mpc_jax import admm, condensed, footholds, reference
+from mpc_jax import condensed, footholds, reference
 from mpc_jax.mpc import MPCSetup
 
 
@@ -61,16 +60,10 @@ def exact_costs(root: Root, sequences: np.ndarray, config: PlannerConfig, setup:
 
 @functools.partial(jax.jit, static_argnames=("config", "setup"))
 def _exact_costs(root, sequences, config, setup):
-    schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[sequences], config.tree_dt,
-                                    setup.mpc.dt)
-    qps = jax.vmap(lambda s: condensed.build_qp(root.problem, s, setup.robot, setup.mpc))(
-        schedules)
-    solution = admm.solve(qps.P, qps.q, admm.BlockDiagonal(qps.A.blocks), qps.l, qps.u,
-                          **dataclasses.asdict(setup.solver))
-    swing = jax.vmap(lambda s: simulate.swing_time_cost(
-        s, root.timers, config.tree_dt, config.swing_weight, config.reference_swing_time))(
-        sequences)
-    return qps.cost(solution.x) + swing
+    return simulate.rollout_costs(root.problem, root.timers, sequences,
+                                  jnp.ones(sequences.shape[0]), setup, config.tree_dt,
+                                  config.swing_weight, config.reference_swing_time,
+                                  shared=False).total
 
 
 def random_root(rng: np.random.Generator, setup: MPCSetup) -> Root:

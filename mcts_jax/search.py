@@ -97,6 +97,11 @@ class PlannerConfig:
         whose three- and four-leg swings dominate a node's mean cost and made the search lose
         to a trot under its own objective (README: planner quality). The tree itself still
         expands every allowed contact (``timing``).
+      rollout_model: the QPs of an expansion's rollouts: 'shared' (one Hessian for the batch,
+        the moment arms of its mean stance feet: one factorisation; the default) or 'exact'
+        (each rollout's own condensed QP, its feet at their footholds: one factorisation per
+        QP and a matrix-vector product per QP and iteration, for a device where those are
+        cheap; see the README's shared-P notes).
     """
 
     tree_dt: float = 0.08
@@ -117,6 +122,7 @@ class PlannerConfig:
     final_plan: str = "best_rollout"
     rollout_statistic: str = "mean"
     rollout_max_swing_legs: int = 2
+    rollout_model: str = "shared"
 
     def __post_init__(self):
         if not self.tree_dt > 0:
@@ -155,6 +161,9 @@ class PlannerConfig:
         if not 0 <= self.rollout_max_swing_legs <= contact.NUM_LEGS:
             raise ValueError(f"rollout_max_swing_legs must lie in [0, 4], got "
                              f"{self.rollout_max_swing_legs}")
+        if self.rollout_model not in ("shared", "exact"):
+            raise ValueError(f"rollout_model must be 'shared' or 'exact', got "
+                             f"{self.rollout_model!r}")
         if self.virtual_loss < 0:
             raise ValueError(f"virtual_loss must be non-negative, got {self.virtual_loss}")
 

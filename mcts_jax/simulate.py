@@ -2,8 +2,9 @@
 
 A rollout of node n completes n's contact sequence to the horizon with contacts drawn uniformly
 among the feasible ones, and costs the MPC tracking cost P̃ of that schedule (the condensed QP,
-solved) plus the swing-time cost. All rollouts of one expansion are one batched QP solve sharing
-P and A (``mpc_jax.condensed.build_shared_qps``).
+solved) plus the swing-time cost. All rollouts of one expansion are one batched QP solve, sharing
+P and A (``mpc_jax.condensed.build_shared_qps``) or each with its own exact QP
+(``mpc_jax.condensed.build_qp``).
 
 Swing-time cost. The paper's term λ Σ_l (T_sw_r − T_sw,l) drives each
 leg's swing time towards a reference; it is implemented as λ·|T_sw − T_sw_r| for every swing phase
@@ -134,17 +135,20 @@ def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
 
 def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequences: jax.Array,
                   weights: jax.Array, setup: MPCSetup, tree_dt: float, swing_weight: float,
-                  reference_swing_time: float,
-                  solver: admm.Settings | None = None) -> RolloutCosts:
-    """Scores complete sequences [B, H] by one batched QP solve (shared P) + swing-time cost.
+                  reference_swing_time: float, solver: admm.Settings | None = None,
+                  shared: bool = True) -> RolloutCosts:
+    """Scores complete sequences [B, H] by one batched QP solve + swing-time cost.
 
+    ``shared``: the rollouts share P and A (one factorisation; the moment arms of the batch's
+    mean stance feet), or each has its exact QP (one factorisation per rollout).
     ``weights`` [B] say which rollouts count (0: padding, ignored by the shared model).
     """
     solver = setup.solver if solver is None else solver
     schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[sequences], tree_dt,
                                     setup.mpc.dt)
-    qps = condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc,
-                                     weights=weights)
+    qps = (condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc,
+                                      weights=weights) if shared else
+           condensed.build_exact_qps(problem, schedules, setup.robot, setup.mpc))
     solution = admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **dataclasses.asdict(solver))
     tracking = qps.cost(solution.x).astype(jnp.float32)
     swing = jax.vmap(lambda s: swing_time_cost(s, root, tree_dt, swing_weight,

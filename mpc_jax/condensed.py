@@ -381,6 +381,19 @@ def build_qp(problem: Problem, schedule: jax.Array, robot: RobotParams,
     return QP(cost_matrix(prediction, config), q, A, l, u, constant, forces.reshape(-1))
 
 
+def build_exact_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
+                    config: MPCConfig, ground_height: jax.Array | float = 0.0) -> QP:
+    """The exact QPs (:func:`build_qp`) of a batch of schedules [B, N, 4] from one problem.
+
+    Returns:
+      A QP with P [B, n, n], q [B, n], A shared (the friction pyramids do not depend on the
+      schedule), l and u [B, m], constant [B], offset [B, n]: ``admm.solve`` solves it in
+      batched mode, each QP with its own factorisation.
+    """
+    qps = jax.vmap(lambda s: build_qp(problem, s, robot, config, ground_height))(schedules)
+    return qps._replace(A=BlockDiagonal(qps.A.blocks[0]))
+
+
 @full_precision
 def build_shared_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
                      config: MPCConfig, ground_height: jax.Array | float = 0.0,

@@ -51,6 +51,8 @@ BAD_INPUTS = [
     (["run", "--set", "planner.rollouts=0"], "planner.rollouts = 0 means scoring nodes by a "
                                              "value function"),
     (["run", "--set", "planner.tree_dt=0"], "tree_dt must be positive"),
+    (["run", "--set", "planner.rollout_model=mean_feet"],
+     "rollout_model must be 'shared' or 'exact'"),
     (["run", "--planner", "ap"], "--planner ap needs --checkpoint"),
     (["run", "--set", "sim.gait=policy"], "needs an action-policy checkpoint"),
     (["run", "--planner", "ap", "--checkpoint", "{vf}"],

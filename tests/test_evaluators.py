@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from mcts_jax import contact, evaluators, search, simulate
+from mpc_jax import condensed, reference_solvers
 from tests.test_planner import CONFIG, SETUP, roots, swing_count
 
 REFERENCE = np.load(os.path.join(os.path.dirname(__file__), "data",
@@ -144,6 +145,37 @@ def test_rollouts_solve_each_distinct_completion_once_and_score_as_all_of_them()
     distinct = len({tuple(r) for r in np.asarray(rows)})
     assert distinct < 4 * config.rollouts // 2
     assert distinct <= int(scores.qps) < 4 * config.rollouts
+
+
+def test_exact_rollouts_cost_what_osqp_gives_each_completions_own_qp():
+    """With ``rollout_model='exact'`` every rollout is its own condensed QP (its feet at their
+    footholds): a node's cheapest rollout costs OSQP's optimum of that completion's QP plus its
+    swing-time cost, with no shared-model error. The shared model of the same batch is off."""
+    root, sequences, mask = _sequences()
+    config = dataclasses.replace(CONFIG, rollouts=6, rollout_max_iter=4000,
+                                 rollout_model="exact")
+    setup = dataclasses.replace(SETUP, solver=dataclasses.replace(SETUP.solver, eps_abs=1e-6,
+                                                                  eps_rel=1e-6))
+    scores = evaluators.Rollouts(config, setup)(None, jax.random.key(2), root, sequences, mask)
+    shared = evaluators.Rollouts(dataclasses.replace(config, rollout_model="shared"), setup)(
+        None, jax.random.key(2), root, sequences, mask)
+    completions = np.asarray(scores.completion)[:4]
+    np.testing.assert_array_equal(completions, np.asarray(shared.completion)[:4])
+    schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[completions], config.tree_dt,
+                                    setup.mpc.dt)
+    expected = []
+    for k in range(4):
+        qp = condensed.build_qp(root.problem, schedules[k], setup.robot, setup.mpc)
+        reference = reference_solvers.osqp_solve(qp.P, qp.q, qp.A, qp.l, qp.u, eps_abs=1e-9,
+                                                 eps_rel=1e-9, max_iter=100000)
+        swing = simulate.swing_time_cost(jnp.asarray(completions[k]), root.timers,
+                                         config.tree_dt, config.swing_weight,
+                                         config.reference_swing_time)
+        expected.append(float(qp.cost(jnp.asarray(reference.x, jnp.float32))) + float(swing))
+    np.testing.assert_allclose(np.asarray(scores.completion_cost)[:4], expected, rtol=1e-4)
+    assert np.max(np.abs(np.asarray(shared.completion_cost)[:4] / np.asarray(expected) - 1)) > 1e-4
+    with pytest.raises(ValueError, match="rollout_model"):
+        dataclasses.replace(config, rollout_model="mean_feet")
 
 
 def test_value_only_and_hybrid_mix_are_the_analytic_ones():
