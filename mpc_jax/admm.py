@@ -420,27 +420,32 @@ class _Scaling(NamedTuple):
 def _ruiz(P, A, q, iterations, shared):
     """Modified Ruiz equilibration of the KKT matrix with OSQP's cost scaling.
 
-    In shared mode the cost scale uses the batch's mean ‖Dq‖∞. Returns scaled P, A and the
-    scaling.
+    In shared mode the cost scale uses the batch's mean ‖Dq‖∞. P's column norms are taken of
+    c·D|P|D without forming it (one pass over |P| per norm; P is scaled once, at the end).
+    Returns scaled P, A and the scaling.
     """
     b, n, _ = P.shape
     m = _a_row_norms(A).shape[0]
+    magnitude = jnp.abs(P)
     D = jnp.ones((n, b), P.dtype)
     E = jnp.ones((m, b), P.dtype)
     c = jnp.ones((b,), P.dtype)
+
+    def p_col_norms(D, c):
+        """[n, b] max_i |c·D_i·P_ij·D_j| of each column j."""
+        return c * D * jnp.max(magnitude * D.T[:, :, None], axis=1).T
+
     for _ in range(iterations):
-        col = jnp.maximum(jnp.max(jnp.abs(P), axis=1).T, _a_col_norms(A))
-        d = 1.0 / jnp.sqrt(_limit(col))
+        d = 1.0 / jnp.sqrt(_limit(jnp.maximum(p_col_norms(D, c), _a_col_norms(A))))
         e = 1.0 / jnp.sqrt(_limit(_a_row_norms(A)))
-        P = d.T[:, :, None] * P * d.T[:, None, :]
         A = _a_scale(A, e, d)
         D, E = D * d, E * e
-        mean_col = _limit(jnp.mean(jnp.max(jnp.abs(P), axis=1), axis=1))
+        mean_col = _limit(jnp.mean(p_col_norms(D, c), axis=0))
         q_norm = jnp.max(jnp.abs(D * q), axis=0)
         q_norm = jnp.mean(q_norm, keepdims=True) if shared else q_norm
         gamma = 1.0 / _limit(jnp.maximum(mean_col, _limit(c * q_norm)))
-        P = gamma[:, None, None] * P
         c = c * gamma
+    P = c[:, None, None] * D.T[:, :, None] * P * D.T[:, None, :]
     return P, A, _Scaling(D, E, c)
 
 
