@@ -118,8 +118,9 @@ def _parser() -> argparse.ArgumentParser:
     planner.add_argument("--optimality", action="store_true",
                          help="also the exhaustive-search check for each K")
     planner.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
-                         help="planner setting of every case, e.g. planner.rollout_buckets=[] "
-                              "(one rollout solve size, for a GPU)")
+                         help="planner setting of every case, e.g. 'planner.rollout_buckets="
+                              "[120, 480, 960]' (a short ladder of rollout solve sizes: the "
+                              "fastest measured on a GPU) or planner.rollout_model=exact")
     objective = which.add_parser("objective",
                                  help="the plan against the best trot-like schedule, scored "
                                       "exactly")
@@ -164,7 +165,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="K, parallel expansions of the vanilla case (default: 1 2 4 8)")
     every.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
                        help="planner setting of the planner cases, e.g. "
-                            "planner.rollout_buckets=[]")
+                            "'planner.rollout_buckets=[120, 480, 960]'")
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
     soak.add_argument("--duration", type=_positive_float, default=600.0,
                       help="simulated seconds per run (default: 600)")
