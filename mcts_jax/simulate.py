@@ -4,7 +4,7 @@ A rollout of node n completes n's contact sequence to the horizon with contacts 
 among the feasible ones, and costs the MPC tracking cost P̃ of that schedule (the condensed QP,
 solved) plus the swing-time cost. All rollouts of one expansion are one batched QP solve, sharing
 P and A (``mpc_jax.condensed.build_shared_qps``) or each with its own exact QP
-(``mpc_jax.condensed.build_qp``).
+(``mpc_jax.condensed.build_exact_qps``).
 
 Swing-time cost. The paper's term λ Σ_l (T_sw_r − T_sw,l) drives each
 leg's swing time towards a reference; it is implemented as λ·|T_sw − T_sw_r| for every swing phase
