@@ -17,8 +17,8 @@ the tree's capacity (capped). The plan is the cheapest complete sequence any rol
 (``final_plan: best_rollout``), or the greedy path of lowest mean cost completed to the horizon by
 the cheapest rollout of its last node (``greedy``).
 
-``plan_with_budget`` runs the same search in jitted chunks from Python and stops at a wall-clock
-budget (the control loop's 80 ms), returning the best plan found so far; it can switch to a
+``plan_with_budget`` runs the same search under a wall-clock budget (the control loop's 80 ms),
+asking the host clock before each step, and returns the best plan found so far; it can switch to a
 second evaluator for the budget's second half (the paper's hybrid planner: the value function
 alone).
 """
@@ -28,12 +28,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from mcts_jax import contact, evaluators
+from mcts_jax import contact, deadline, evaluators
 from mcts_jax.tree import Tree, init_tree, update
 from mpc_jax import condensed
 from mpc_jax.mpc import MPCSetup
@@ -383,10 +384,13 @@ def select_many(tree: Tree, count: int, exploration: float,
     return jnp.stack(nodes)
 
 
-def _search(search: _Search, root: Root, params: Any, max_steps: int, *,
-            config: PlannerConfig, evaluator: evaluators.Evaluator) -> _Search:
+def _search(search: _Search, root: Root, params: Any, max_steps: int,
+            ticket: jax.Array | None = None, *, config: PlannerConfig,
+            evaluator: evaluators.Evaluator) -> _Search:
     """Runs the search loop for at most ``max_steps`` more search steps, each selecting and
-    expanding up to K = ``parallel_expansions`` nodes (jittable)."""
+    expanding up to K = ``parallel_expansions`` nodes (jittable); with a deadline ``ticket``
+    (``deadline.DEADLINES.until``) a step starts only while ``deadline.may_start`` says it
+    fits."""
     width = config.parallel_expansions
 
     def body(carry):
@@ -415,7 +419,8 @@ def _search(search: _Search, root: Root, params: Any, max_steps: int, *,
 
     def cond(carry):
         search, step = carry
-        return (search.status == Status.RUNNING) & (step < max_steps)
+        go = (search.status == Status.RUNNING) & (step < max_steps)
+        return go if ticket is None else go & deadline.may_start(ticket)
 
     return jax.lax.while_loop(cond, body, (search, jnp.zeros((), jnp.int32)))[0]
 
@@ -507,18 +512,19 @@ def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
                      evaluator: evaluators.Evaluator | None = None,
                      late_evaluator: evaluators.Evaluator | None = None,
                      late_after: float = 0.5, budget: float = 0.08,
-                     chunk: int = 1) -> PlanResult:
+                     clock: Callable[[], float] = time.perf_counter) -> PlanResult:
     """``plan`` under a wall-clock budget [s], as the control loop runs it.
 
-    The search runs in jitted chunks of ``chunk`` search steps (each selects and expands K =
+    Each phase of the search is one jitted call that asks the host clock before every search
+    step (``mcts_jax.deadline``): a step starts only if the longest step of its phase so far
+    would still end within the budget (an expansion's cost depends on how many children it
+    scores, so the last one is a poor predictor). Each step selects and expands K =
     ``parallel_expansions`` nodes, as ``plan`` does, so with a budget that never ends the two
-    give the same tree); a chunk starts only if the longest chunk of its phase so far would
-    still fit in the budget (an expansion's cost depends on how many children it scores, so the
-    last one is a poor predictor). With a ``late_evaluator``, once ``late_after`` of the budget
-    is spent new nodes are scored by it instead (the paper's hybrid planner switches to the
-    value function alone when its time runs short, so the search can still reach the horizon;
+    give the same tree. With a ``late_evaluator``, once ``late_after`` of the budget is spent
+    new nodes are scored by it instead (the paper's hybrid planner switches to the value
+    function alone when its time runs short, so the search can still reach the horizon;
     ``evaluators.late_for_planner`` gives that one). Stops with status CAPPED when the budget
-    ends first.
+    ends first. ``clock`` [s] is the time the budget is counted in.
 
     The first call of each evaluator compiles (seconds): before the control loop starts, call
     it once with a large budget and ``late_after=1`` and once with ``late_after=0``.
@@ -526,21 +532,15 @@ def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
     config.check_mpc(setup.mpc)
     check_root(root, setup)
     evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
-    start = time.perf_counter()
+    start = clock()
     search = _start_jit(key, root, config=config)
     phases = [(evaluator, budget if late_evaluator is None else late_after * budget)]
     if late_evaluator is not None:
         phases.append((late_evaluator, budget))
-    steps = jnp.asarray(chunk, jnp.int32)
+    steps = jnp.asarray(config.max_expansions, jnp.int32)
     for phase_evaluator, until in phases:
-        longest = 0.0
-        while int(search.status) == Status.RUNNING and int(search.expansions) < \
-                config.max_expansions:
-            now = time.perf_counter() - start
-            if now + longest > until:
-                break
-            search = _search_jit(search, root, params, steps, config=config,
-                                 evaluator=phase_evaluator)
-            jax.block_until_ready(search.status)
-            longest = max(longest, time.perf_counter() - start - now)
+        with deadline.DEADLINES.until(start + until, clock) as ticket:
+            search = _search_jit(search, root, params, steps, jnp.asarray(ticket, jnp.int32),
+                                 config=config, evaluator=phase_evaluator)
+            jax.block_until_ready(search.status)     # the ticket must outlive the call
     return _result_jit(search, config=config, setup=setup)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcts_jax import contact, evaluators, search
+from mcts_jax import contact, deadline, evaluators, search
 from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 from mcts_jax.tree import Tree
 from mpc_jax.condensed import MPCConfig
@@ -203,33 +203,62 @@ def test_root_of_the_wrong_shape_names_the_field():
         search.plan_with_budget(jax.random.key(0), short, config=CONFIG, setup=SETUP)
 
 
+class TickingClock:
+    """A clock that advances one second each time it is read."""
+
+    def __init__(self):
+        self.now = -1.0
+
+    def __call__(self):
+        self.now += 1.0
+        return self.now
+
+
 def test_budget_mode_stops_in_time_and_returns_a_plan():
     root = roots(1, seed=7)[0]
-    search.plan_with_budget(jax.random.key(0), root, config=CONFIG, setup=SETUP, budget=10.0)
     nothing = search.plan_with_budget(jax.random.key(0), root, config=CONFIG, setup=SETUP,
                                       budget=0.0)
     assert int(nothing.status) == search.Status.CAPPED and int(nothing.expansions) == 0
     np.testing.assert_array_equal(nothing.sequence, np.broadcast_to(root.timers.contact, (3, 4)))
     full = search.plan_with_budget(jax.random.key(0), root, config=CONFIG, setup=SETUP,
-                                   budget=10.0)
+                                   budget=1e3, clock=TickingClock())
     direct = search.plan(jax.random.key(0), root, config=CONFIG, setup=SETUP)
     np.testing.assert_array_equal(full.sequence, direct.sequence)
     assert int(full.expansions) == int(direct.expansions)
+    # The clock is read at the start (0 s) and before each step (1, 2, 3 s): in 3.5 s two
+    # steps fit, and the tree is the first two expansions of the whole search.
+    two = search.plan_with_budget(jax.random.key(0), root, config=CONFIG, setup=SETUP,
+                                  budget=3.5, clock=TickingClock())
+    assert int(two.expansions) == 2 and int(two.status) == search.Status.CAPPED
+    count = int(two.tree.node_count)
+    for field in ("parent", "action"):
+        np.testing.assert_array_equal(getattr(two.tree, field)[:count],
+                                      getattr(direct.tree, field)[:count])
 
 
 def test_budget_mode_with_parallel_expansions_runs_the_same_search_steps():
-    """With K = 2 each budgeted chunk is one search step of two expansions, as in ``plan``: a
-    budget that never ends gives the same tree (a chunk of one expansion, as before, left the
-    second selection of every step idle)."""
+    """With K = 2 each budgeted search step is two expansions, as in ``plan``: a budget that
+    never ends gives the same tree (an early budgeted loop that counted expansions instead of
+    steps left the second selection of every step idle)."""
     config = dataclasses.replace(CONFIG, parallel_expansions=2, capacity=80)
     root = roots(1, seed=7)[0]
     full = search.plan_with_budget(jax.random.key(0), root, config=config, setup=SETUP,
-                                   budget=1e3)
+                                   budget=1e3, clock=TickingClock())
     direct = search.plan(jax.random.key(0), root, config=config, setup=SETUP)
     assert int(full.expansions) == int(direct.expansions)
     for field in ("parent", "action", "visits"):
         np.testing.assert_array_equal(getattr(full.tree, field), getattr(direct.tree, field))
     np.testing.assert_array_equal(full.sequence, direct.sequence)
+
+
+def test_deadline_gate_starts_a_step_only_if_the_longest_step_so_far_still_fits():
+    deadlines = deadline.Deadlines()
+    times = iter([0.0, 1.0, 3.0, 3.5, 4.0])
+    with deadlines.until(5.0, lambda: next(times)) as ticket:
+        # steps of 1 s then 2 s: at 3.5 the longest (2 s) would end at 5.5, past the deadline
+        assert [bool(deadlines.may_start(np.int32(ticket))) for _ in range(4)] == [
+            True, True, True, False]
+    assert not deadlines.may_start(np.int32(ticket))            # closed
 
 
 def test_budget_mode_finishes_with_the_value_function_alone():
@@ -239,8 +268,8 @@ def test_budget_mode_finishes_with_the_value_function_alone():
     result = search.plan_with_budget(
         jax.random.key(0), root, jnp.asarray(target), config=hybrid, setup=SETUP,
         evaluator=evaluators.for_planner(hybrid, SETUP, target_indicator),
-        late_evaluator=evaluators.late_for_planner(hybrid, target_indicator), budget=30.0,
-        late_after=0.0)
+        late_evaluator=evaluators.late_for_planner(hybrid, target_indicator), budget=1e3,
+        late_after=0.0, clock=TickingClock())     # no step in the first phase, 10³ in the second
     tree = jax.tree.map(np.asarray, result.tree)
     simulated = np.arange(1, int(tree.node_count))
     assert np.all(np.isnan(tree.rollout_cost[simulated]))      # no rollout was run
