@@ -88,10 +88,9 @@ def _is_ancestor(tree, ancestor, node):
 def test_parallel_expansions_cut_the_sequential_steps():
     """K = 4 expands distinct nodes per step (virtual loss): about K times fewer steps."""
     root = roots(1, seed=5)[0]
-    config = dataclasses.replace(CONFIG, capacity=400)
-    one = search.plan(jax.random.key(0), root, config=config, setup=SETUP)
-    four = search.plan(jax.random.key(0), root, config=dataclasses.replace(
-        config, parallel_expansions=4), setup=SETUP)
+    one = search.plan(jax.random.key(0), root, config=dataclasses.replace(
+        PARALLEL, parallel_expansions=1), setup=SETUP)
+    four = search.plan(jax.random.key(0), root, config=PARALLEL, setup=SETUP)
     tree = jax.tree.map(np.asarray, four.tree)
     parents = tree.parent[1:int(tree.node_count)]
     assert len(np.unique(parents)) == int(four.expansions)      # no node expanded twice
@@ -237,10 +236,10 @@ def test_budget_mode_stops_in_time_and_returns_a_plan():
 
 
 def test_budget_mode_with_parallel_expansions_runs_the_same_search_steps():
-    """With K = 2 each budgeted search step is two expansions, as in ``plan``: a budget that
+    """With K = 4 each budgeted search step is four expansions, as in ``plan``: a budget that
     never ends gives the same tree (an early budgeted loop that counted expansions instead of
-    steps left the second selection of every step idle)."""
-    config = dataclasses.replace(CONFIG, parallel_expansions=2, capacity=80)
+    steps left the other selections of every step idle)."""
+    config = PARALLEL
     root = roots(1, seed=7)[0]
     full = search.plan_with_budget(jax.random.key(0), root, config=config, setup=SETUP,
                                    budget=1e3, clock=TickingClock())
