@@ -230,7 +230,11 @@ class _Search(NamedTuple):
 
 
 def select(tree: Tree, exploration: float) -> jax.Array:
-    """Index of the node to expand next: the LCB descent from the root (see the module doc)."""
+    """Index of the node to expand next: the LCB descent from the root (see the module doc).
+
+    The descent takes at most ``depth_limit`` steps, so it is a loop of that many (static)
+    steps that stays put once it reaches a node it cannot descend from: no data-dependent loop
+    condition, which on a GPU would cost a device-to-host copy per step."""
     means = tree.mean_cost()
 
     def lcb_child(node):
@@ -245,7 +249,11 @@ def select(tree: Tree, exploration: float) -> jax.Array:
     def descend(node):
         return tree.expanded[node] & ~tree.dead_end[node] & (tree.depth[node] < tree.depth_limit)
 
-    return jax.lax.while_loop(descend, lcb_child, jnp.asarray(Tree.ROOT_INDEX, jnp.int32))
+    def step(_, node):
+        return jnp.where(descend(node), lcb_child(node), node)
+
+    return jax.lax.fori_loop(0, tree.depth_limit, step,
+                             jnp.asarray(Tree.ROOT_INDEX, jnp.int32), unroll=True)
 
 
 class Candidates(NamedTuple):
@@ -299,18 +307,20 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
                             scores._replace(cost=cost, qps=jnp.zeros(cost.shape, jnp.int32)))
     for k in range(nodes.shape[0]):
         one = jax.tree.map(lambda a, k=k: a[k], (kids, per_node))
-        tree = jax.lax.cond(active[k], functools.partial(_add_children, node=nodes[k]),
-                            lambda tree, one: tree, tree, one)
+        tree = _add_children(tree, one, node=nodes[k], active=active[k])
     return tree, scores.qps
 
 
 def _add_children(tree: Tree, one: tuple[Candidates, evaluators.Evaluation], *,
-                  node: jax.Array) -> Tree:
-    """Writes the scored candidate children of ``node`` into the tree and backpropagates."""
+                  node: jax.Array, active: jax.Array) -> Tree:
+    """Writes the scored candidate children of ``node`` into the tree and backpropagates; an
+    inactive ``node`` changes nothing (its writes are dropped: no data-dependent branch)."""
     kids, scores = one
-    feasible, actions = kids.feasible, jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
+    feasible = kids.feasible & active
+    actions = jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
     count = jnp.sum(feasible)
     slots = jnp.where(feasible, tree.node_count + jnp.cumsum(feasible) - 1, tree.capacity)
+    target = jnp.where(active, node, tree.capacity)
     tree = dataclasses.replace(
         tree,
         parent=update(tree.parent, jnp.broadcast_to(node, slots.shape), slots),
@@ -326,27 +336,36 @@ def _add_children(tree: Tree, one: tuple[Candidates, evaluators.Evaluation], *,
         node_cost=update(tree.node_cost, scores.cost, slots),
         completion=update(tree.completion, scores.completion, slots),
         completion_cost=update(tree.completion_cost, scores.completion_cost, slots),
-        children=tree.children.at[node].set(jnp.where(feasible, slots, Tree.UNVISITED)),
-        expanded=tree.expanded.at[node].set(True),
-        dead_end=tree.dead_end.at[node].set(count == 0),
+        children=tree.children.at[target].set(jnp.where(feasible, slots, Tree.UNVISITED),
+                                              mode="drop"),
+        expanded=tree.expanded.at[target].set(True, mode="drop"),
+        dead_end=tree.dead_end.at[target].set(count == 0, mode="drop"),
         node_count=tree.node_count + count,
     )
-    return backpropagate(tree, node, count, jnp.sum(jnp.where(feasible, scores.cost, 0.0)))
+    return backpropagate(tree, jnp.where(active, node, Tree.NO_PARENT), count,
+                         jnp.sum(jnp.where(feasible, scores.cost, 0.0)))
 
 
 def backpropagate(tree: Tree, node: jax.Array, visits: jax.Array, cost: jax.Array) -> Tree:
     """Adds ``visits`` simulations of total ``cost`` to ``node`` and all its ancestors; an
-    ancestor all of whose children are dead ends becomes one too."""
-    def step(carry):
-        tree, node = carry
-        kids = tree.children[node]
-        dead = tree.expanded[node] & jnp.all((kids < 0) | tree.dead_end[jnp.maximum(kids, 0)])
-        tree = dataclasses.replace(tree, visits=tree.visits.at[node].add(visits),
-                                   cost_sum=tree.cost_sum.at[node].add(cost),
-                                   dead_end=tree.dead_end.at[node].set(dead))
-        return tree, tree.parent[node]
+    ancestor all of whose children are dead ends becomes one too. A ``node`` of NO_PARENT
+    changes nothing.
 
-    tree, _ = jax.lax.while_loop(lambda c: c[1] != Tree.NO_PARENT, step, (tree, node))
+    The path to the root holds at most ``depth_limit + 1`` nodes: a loop of that many (static)
+    steps, whose writes past the root are dropped (see :func:`select`)."""
+    def step(_, carry):
+        tree, node = carry
+        safe = jnp.maximum(node, 0)
+        target = jnp.where(node >= 0, node, tree.capacity)          # past the root: dropped
+        kids = tree.children[safe]
+        dead = tree.expanded[safe] & jnp.all((kids < 0) | tree.dead_end[jnp.maximum(kids, 0)])
+        tree = dataclasses.replace(
+            tree, visits=tree.visits.at[target].add(visits, mode="drop"),
+            cost_sum=tree.cost_sum.at[target].add(cost, mode="drop"),
+            dead_end=tree.dead_end.at[target].set(dead, mode="drop"))
+        return tree, jnp.where(node >= 0, tree.parent[safe], Tree.NO_PARENT)
+
+    tree, _ = jax.lax.fori_loop(0, tree.depth_limit + 1, step, (tree, node), unroll=True)
     return tree
 
 
@@ -366,7 +385,11 @@ def best_sequence(tree: Tree) -> tuple[jax.Array, jax.Array]:
         usable = (kids >= 0) & ~tree.dead_end[jnp.maximum(kids, 0)]
         return tree.expanded[node] & jnp.any(usable) & (tree.depth[node] < tree.depth_limit)
 
-    node = jax.lax.while_loop(descend, child, jnp.asarray(Tree.ROOT_INDEX, jnp.int32))
+    def step(_, node):
+        return jnp.where(descend(node), child(node), node)
+
+    node = jax.lax.fori_loop(0, tree.depth_limit, step, jnp.asarray(Tree.ROOT_INDEX, jnp.int32),
+                             unroll=True)
     return tree.completion[node], node
 
 

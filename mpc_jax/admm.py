@@ -686,9 +686,12 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
     def body(loop):
         rho_vec = _rho_vector(loop.rho, row_type)
         remaining = settings.max_iter - loop.count
-        before, after = jax.lax.cond(remaining >= settings.check_termination,
-                                     lambda: run_chunk(loop, rho_vec, None),
-                                     lambda: run_chunk(loop, rho_vec, remaining))
+        if settings.max_iter % settings.check_termination == 0:   # every chunk is whole
+            before, after = run_chunk(loop, rho_vec, None)
+        else:
+            before, after = jax.lax.cond(remaining >= settings.check_termination,
+                                         lambda: run_chunk(loop, rho_vec, None),
+                                         lambda: run_chunk(loop, rho_vec, remaining))
         running = loop.status < 0
         it = _masked(running, after, loop.it)
         ran = jnp.minimum(settings.check_termination, remaining)

@@ -208,6 +208,26 @@ def test_tail_batches_at_every_level_return_what_the_whole_batch_would():
     np.testing.assert_allclose(tails.x, whole.x, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("max_iter", [23, 25])
+def test_the_iteration_cap_holds_whether_or_not_it_ends_a_whole_check_interval(max_iter):
+    """With tolerances no problem meets and ρ fixed, every problem runs exactly max_iter
+    iterations, reports MAX_ITER_REACHED and ends where checking after every iteration ends:
+    23 ends inside an interval of 5 (a partial last chunk), 25 on one (every chunk whole)."""
+    rng = np.random.default_rng(11)
+    P, _, A, l, u = random_feasible_qp(rng, 6, 5)
+    q = rng.normal(size=(16, 6))
+    settings = dict(eps_abs=1e-14, eps_rel=1e-14, adaptive_rho=False, tail_fraction=0.0,
+                    max_iter=max_iter)
+    with jax.enable_x64(True):
+        chunked = admm.solve(P, q, A, l, u, check_termination=5, **settings)
+        every = admm.solve(P, q, A, l, u, check_termination=1, **settings)
+        shorter = admm.solve(P, q, A, l, u, check_termination=5, **dict(settings, max_iter=20))
+    np.testing.assert_array_equal(chunked.iterations, max_iter)
+    assert np.all(np.asarray(chunked.status) == admm.Status.MAX_ITER_REACHED)
+    np.testing.assert_allclose(chunked.x, every.x, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(chunked.x, shorter.x, rtol=1e-9, atol=1e-9)
+
+
 def test_block_diagonal_constraints_match_dense():
     rng = np.random.default_rng(6)
     k, r, c = 4, 3, 2
