@@ -14,7 +14,9 @@ half) with the fraction of nodes scored by rollouts there (the paper: 39 % at M 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
 import time
 
 import jax
@@ -23,8 +25,9 @@ import numpy as np
 
 from mcts_gait import VALUE_FUNCTION
 from mcts_gait.bench_objective import planner_config
-from mcts_gait.bench_qp import walking_root
-from mcts_jax import contact, evaluators, exhaustive, policy, search, value
+from mcts_gait.bench_qp import median_time, walking_root
+from mcts_jax import contact, deadline, evaluators, exhaustive, policy, search, simulate, value
+from mpc_jax import admm
 from mpc_jax.mpc import MPCSetup
 from train.train import load_for_planner
 
@@ -98,10 +101,82 @@ def _policy_case(name: str, config: search.PlannerConfig, setup: MPCSetup, root:
             "budget_rollout_node_fraction": 0.0}
 
 
+def step_breakdown(config: search.PlannerConfig, setup: MPCSetup, root: search.Root,
+                   evaluator: evaluators.Evaluator, repeats: int) -> dict:
+    """Where the time of a search step goes (a rollout planner; K = parallel_expansions).
+
+    One plan (key 1) runs once as one call (``plan``) and once one step per call (the budgeted
+    search's compiled program, no deadline): its steps, the mean time of a step inside the
+    plan's call and the median in a call of its own (the difference is what a host round trip
+    per step costs). Then each part of a step is timed as a function of its own: the K
+    selections (LCB descents with virtual loss, on the tree halfway through), and the QP build
+    and solve of every batch size the steps solved (the tree's cheapest completions as rows),
+    averaged over the steps. The rest of a step is drawing the completions, finding the
+    distinct ones, writing the nodes and backpropagating.
+    """
+    key = jax.random.key(1)
+    plan_s = median_time(functools.partial(search.plan, config=config, setup=setup,
+                                           evaluator=evaluator), key, root, None,
+                         repeats=repeats)
+    step_seconds, sizes, trees = [], [], []
+    with deadline.DEADLINES.until(math.inf) as ticket:
+        state = search._start_jit(key, root, config=config)
+        while int(state.status) == search.Status.RUNNING:
+            start = time.perf_counter()
+            after = jax.block_until_ready(search._search_jit(
+                state, root, None, jnp.asarray(1, jnp.int32), jnp.asarray(ticket, jnp.int32),
+                config=config, evaluator=evaluator))
+            step_seconds.append(time.perf_counter() - start)
+            sizes.append(int(after.qps) - int(state.qps))
+            trees.append(state.tree)
+            state = after
+    steps = len(step_seconds)
+    tree = trees[steps // 2]
+    select = jax.jit(lambda tree: search.select_many(tree, config.parallel_expansions,
+                                                     config.exploration, config.virtual_loss))
+    select_s = median_time(select, tree, repeats=repeats)
+    completions = state.tree.completion[1:int(state.tree.node_count)]
+    shared = config.rollout_model == "shared"
+    build = jax.jit(lambda rows, weights: simulate.rollout_qps(
+        root.problem, rows, weights, setup, config.tree_dt, shared))
+    solver = dataclasses.asdict(dataclasses.replace(setup.solver,
+                                                    max_iter=config.rollout_max_iter))
+    solve = jax.jit(lambda qps: admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **solver))
+    per_size = {}
+    for size in sorted(set(sizes) - {0}):
+        rows = completions[jnp.arange(size) % completions.shape[0]]
+        weights = jnp.ones(size, jnp.float32)
+        per_size[size] = {"steps": sizes.count(size),
+                          "build_ms": 1e3 * median_time(build, rows, weights, repeats=repeats),
+                          "solve_ms": 1e3 * median_time(solve, build(rows, weights),
+                                                        repeats=repeats)}
+    mean = {part: sum(row["steps"] * row[part] for row in per_size.values()) / max(steps, 1)
+            for part in ("build_ms", "solve_ms")}
+    in_plan = 1e3 * plan_s / max(steps, 1)
+    return {"steps": steps, "expansions": int(state.expansions), "qps": int(state.qps),
+            "plan_ms": 1e3 * plan_s, "step_ms_in_plan": in_plan,
+            "step_ms_own_call": 1e3 * float(np.median(step_seconds)),
+            "qps_per_step": int(state.qps) / max(steps, 1), "select_ms": 1e3 * select_s,
+            **mean, "rest_ms": in_plan - 1e3 * select_s - mean["build_ms"] - mean["solve_ms"],
+            "batch_sizes": {str(size): row for size, row in per_size.items()}}
+
+
+def print_breakdown(row: dict) -> None:
+    step = row["step_ms_in_plan"]
+    sizes = ", ".join(f"{size} × {part['steps']}" for size, part in row["batch_sizes"].items())
+    print(f"  a step, mean of {row['steps']} ({row['plan_ms']:.1f} ms a plan): {step:.2f} ms in "
+          f"the plan's call ({row['step_ms_own_call']:.2f} ms median in a call of its own) = "
+          f"selection {row['select_ms']:.2f} + QP build {row['build_ms']:.2f} + QP solve "
+          f"{row['solve_ms']:.2f} + the rest {row['rest_ms']:.2f} ms "
+          f"({100 * row['rest_ms'] / step:.0f} %); QP batches {sizes}", flush=True)
+
+
 def run_case(name: str, config: search.PlannerConfig, kind: str | None, setup: MPCSetup,
-             root: search.Root, repeats: int, budget: float, network=None) -> dict:
+             root: search.Root, repeats: int, budget: float, network=None,
+             breakdown: bool = False) -> dict:
     """The figures of one planner from one root (``network``: (function, params) of the VF or
-    the AP for ``kind`` 'vf' / 'ap')."""
+    the AP for ``kind`` 'vf' / 'ap'; ``breakdown``: also :func:`step_breakdown`, for the
+    rollout planners)."""
     if kind == "ap":
         return _policy_case(name, config, setup, root, repeats, network)
     value_fn, params = network if kind == "vf" else (None, None)
@@ -162,6 +237,8 @@ def run_case(name: str, config: search.PlannerConfig, kind: str | None, setup: M
         "budget_expansions_median": float(np.median(budget_expansions)),
         "budget_rollout_node_fraction": float(np.mean(with_rollouts)),
     }
+    if breakdown and kind is None:
+        row["breakdown"] = step_breakdown(config, setup, root, evaluator, repeats)
     return row
 
 
@@ -169,9 +246,10 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
         roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
         with_optimality: bool = False, value_checkpoint: str = VALUE_FUNCTION,
-        policy_checkpoint: str | None = None) -> dict:
+        policy_checkpoint: str | None = None, breakdown: bool = False) -> dict:
     """Benchmarks the cases ``which`` (letters of :func:`cases`) from ``roots``; 'e' (AP) needs
-    ``policy_checkpoint``. Returns the report (also printed as a table)."""
+    ``policy_checkpoint``; ``breakdown``: where a step's time goes, for the vanilla cases.
+    Returns the report (also printed as a table)."""
     setup = MPCSetup() if setup is None else setup
     config = search.PlannerConfig() if config is None else config
     if "e" in which and policy_checkpoint is None:
@@ -198,7 +276,7 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
                 continue
             print(f"{name:<20} {root_name:<8} … compiling and timing", flush=True)
             row = run_case(name, case_config, kind, setup, root, repeats, budget,
-                           networks.get(kind))
+                           networks.get(kind), breakdown and name[0] == "a")
             row["root"] = root_name
             report["cases"].append(row)
             print(f"{name:<20} {root_name:<8} {row['plan_ms_median']:>9.1f} "
@@ -211,6 +289,8 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
                   f"{row['budget_converged_fraction']:>5.2f} "
                   f"{row['budget_expansions_median']:>4.0f} "
                   f"{100 * row['budget_rollout_node_fraction']:>7.0f}%", flush=True)
+            if "breakdown" in row:
+                print_breakdown(row["breakdown"])
     if with_optimality:
         report["optimality"] = optimality(setup, parallel)
     return report
@@ -222,7 +302,7 @@ def main(args) -> None:
                  config=planner_config(args.set), which=tuple(args.cases), roots=tuple(args.roots),
                  parallel=tuple(args.parallel), with_optimality=args.optimality,
                  value_checkpoint=args.checkpoint or VALUE_FUNCTION,
-                 policy_checkpoint=args.policy)
+                 policy_checkpoint=args.policy, breakdown=args.breakdown)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

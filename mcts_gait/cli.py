@@ -117,6 +117,10 @@ def _parser() -> argparse.ArgumentParser:
                          help="K, parallel expansions of the vanilla case (e.g. 1 2 4 8)")
     planner.add_argument("--optimality", action="store_true",
                          help="also the exhaustive-search check for each K")
+    planner.add_argument("--breakdown", action="store_true",
+                         help="also: where a vanilla search step's time goes (selection, QP "
+                              "build, QP solve, the rest; a step in the plan's call and in a "
+                              "call of its own)")
     planner.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
                          help="planner setting of every case, e.g. 'planner.rollout_buckets="
                               "[120, 480, 960]' (a short ladder of rollout solve sizes: the "

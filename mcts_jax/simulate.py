@@ -133,6 +133,19 @@ def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
     return Distinct(first, index, weight, jnp.sum(new).astype(jnp.int32))
 
 
+def rollout_qps(problem: condensed.Problem, sequences: jax.Array, weights: jax.Array,
+                setup: MPCSetup, tree_dt: float, shared: bool = True) -> condensed.QP:
+    """The MPC QPs of complete sequences [B, H] (contact indices, one per tree step): sharing P
+    and A (``condensed.build_shared_qps``, ``weights`` [B] shaping the shared model) or each
+    its own (``condensed.build_exact_qps``)."""
+    schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[sequences], tree_dt,
+                                    setup.mpc.dt)
+    if shared:
+        return condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc,
+                                          weights=weights)
+    return condensed.build_exact_qps(problem, schedules, setup.robot, setup.mpc)
+
+
 def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequences: jax.Array,
                   weights: jax.Array, setup: MPCSetup, tree_dt: float, swing_weight: float,
                   reference_swing_time: float, solver: admm.Settings | None = None,
@@ -144,11 +157,7 @@ def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequen
     ``weights`` [B] say which rollouts count (0: padding, ignored by the shared model).
     """
     solver = setup.solver if solver is None else solver
-    schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[sequences], tree_dt,
-                                    setup.mpc.dt)
-    qps = (condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc,
-                                      weights=weights) if shared else
-           condensed.build_exact_qps(problem, schedules, setup.robot, setup.mpc))
+    qps = rollout_qps(problem, sequences, weights, setup, tree_dt, shared)
     solution = admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **dataclasses.asdict(solver))
     tracking = qps.cost(solution.x).astype(jnp.float32)
     swing = jax.vmap(lambda s: swing_time_cost(s, root, tree_dt, swing_weight,

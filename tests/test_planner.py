@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mcts_gait import bench_planner
 from mcts_jax import contact, deadline, evaluators, search
 from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 from mcts_jax.tree import Tree
@@ -238,16 +239,31 @@ def test_budget_mode_stops_in_time_and_returns_a_plan():
 def test_budget_mode_with_parallel_expansions_runs_the_same_search_steps():
     """With K = 4 each budgeted search step is four expansions, as in ``plan``: a budget that
     never ends gives the same tree (an early budgeted loop that counted expansions instead of
-    steps left the other selections of every step idle)."""
+    steps left the other selections of every step idle). ``bench planner --breakdown`` runs
+    the same compiled search one step per call: same expansions and QPs as ``plan``, at most
+    K expansions a step, and a time for each part of a step."""
     config = PARALLEL
     root = roots(1, seed=7)[0]
+    evaluator = evaluators.Rollouts(config, SETUP)              # plan_with_budget's default
     full = search.plan_with_budget(jax.random.key(0), root, config=config, setup=SETUP,
                                    budget=1e3, clock=TickingClock())
-    direct = search.plan(jax.random.key(0), root, config=config, setup=SETUP)
+    direct = search.plan(jax.random.key(0), root, config=config, setup=SETUP,
+                         evaluator=evaluator)
     assert int(full.expansions) == int(direct.expansions)
     for field in ("parent", "action", "visits"):
         np.testing.assert_array_equal(getattr(full.tree, field), getattr(direct.tree, field))
     np.testing.assert_array_equal(full.sequence, direct.sequence)
+
+    row = bench_planner.step_breakdown(config, SETUP, root, evaluator, repeats=1)
+    other = search.plan(jax.random.key(1), root, config=config, setup=SETUP, evaluator=evaluator)
+    assert row["expansions"] == int(other.expansions) and row["qps"] == int(other.qps)
+    assert -(-row["expansions"] // 4) <= row["steps"] <= row["expansions"] + 1
+    batches = row["batch_sizes"]
+    assert sum(int(size) * part["steps"] for size, part in batches.items()) == row["qps"]
+    assert sum(part["steps"] for part in batches.values()) <= row["steps"]
+    for part in ("plan_ms", "step_ms_own_call", "select_ms", "build_ms", "solve_ms"):
+        assert row[part] > 0, part
+    assert row["step_ms_in_plan"] == pytest.approx(row["plan_ms"] / row["steps"])
 
 
 def test_deadline_gate_starts_a_step_only_if_the_longest_step_so_far_still_fits():
