@@ -25,9 +25,8 @@ import numpy as np
 
 from mcts_gait import VALUE_FUNCTION
 from mcts_gait.bench_objective import planner_config
-from mcts_gait.bench_qp import median_time, walking_root
+from mcts_gait.bench_qp import jit_solve, median_time, walking_root
 from mcts_jax import contact, deadline, evaluators, exhaustive, policy, search, simulate, value
-from mpc_jax import admm
 from mpc_jax.mpc import MPCSetup
 from train.train import load_for_planner
 
@@ -141,7 +140,7 @@ def step_breakdown(config: search.PlannerConfig, setup: MPCSetup, root: search.R
         root.problem, rows, weights, setup, config.tree_dt, shared))
     solver = dataclasses.asdict(dataclasses.replace(setup.solver,
                                                     max_iter=config.rollout_max_iter))
-    solve = jax.jit(lambda qps: admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **solver))
+    solve = jit_solve(solver)
     per_size = {}
     for size in sorted(set(sizes) - {0}):
         rows = completions[jnp.arange(size) % completions.shape[0]]
