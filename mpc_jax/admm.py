@@ -204,8 +204,9 @@ class Solution:
       status: [...] int32 :class:`Status` code.
       iterations: [...] int32 ADMM iterations run.
       objective: [...] 1/2 xᵀPx + qᵀx at x.
-      prim_res: [...] ‖Ax − z‖∞.
-      dual_res: [...] ‖Px + q + Aᵀy‖∞.
+      prim_res: [...] ‖Ax − z‖∞ at x (0 for a problem stopped before its first check: invalid
+        input, crossed bounds, a non-convex P).
+      dual_res: [...] ‖Px + q + Aᵀy‖∞ at x (likewise).
     """
 
     x: jax.Array
@@ -604,6 +605,8 @@ class _Loop(NamedTuple):
     status: jax.Array      # [B] int32, -1 while running
     iterations: jax.Array  # [B] int32
     count: jax.Array       # [] iterations run by the loop
+    prim_res: jax.Array    # [B] unscaled residuals of the last check of each problem's iterate
+    dual_res: jax.Array    # [B]
 
 
 class _Problem(NamedTuple):
@@ -706,13 +709,18 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
                            jnp.where(primal_infeasible, Status.PRIMAL_INFEASIBLE,
                                      jnp.where(dual_infeasible, Status.DUAL_INFEASIBLE, -1)))
         status = jnp.where(running, status, loop.status).astype(jnp.int32)
+        prim_res = jnp.where(running, chk.prim_res, loop.prim_res)
+        dual_res = jnp.where(running, chk.dual_res, loop.dual_res)
         if not settings.adaptive_rho:
-            return _Loop(it, loop.rho, loop.kkt_inv, status, iterations, count)
-        due = (count % settings.adaptive_rho_interval == 0) & jnp.any(status < 0)
+            return _Loop(it, loop.rho, loop.kkt_inv, status, iterations, count, prim_res,
+                         dual_res)
+        # No ρ update after the last iteration: its factorisation would never be used.
+        due = ((count % settings.adaptive_rho_interval == 0) & (count < settings.max_iter)
+               & jnp.any(status < 0))
         rho, kkt_inv, it, status = jax.lax.cond(
             due, lambda: adapt_rho(loop, it, chk, status, rho_vec),
             lambda: (loop.rho, loop.kkt_inv, it, status))
-        return _Loop(it, rho, kkt_inv, status, iterations, count)
+        return _Loop(it, rho, kkt_inv, status, iterations, count, prim_res, dual_res)
 
     def cond(loop):
         running = jnp.sum(loop.status < 0)
@@ -721,17 +729,16 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
     return jax.lax.while_loop(cond, body, loop)
 
 
-def _result(problem: _Problem, loop: _Loop, settings: Settings) -> Solution:
-    """The unscaled solution (batch-last fields) of a finished loop."""
+def _result(problem: _Problem, loop: _Loop) -> Solution:
+    """The unscaled solution (batch-last fields) of a finished loop (its residuals are those
+    of the loop's last check, which every problem's final iterate had)."""
     data, bounds, row_type = problem
     D, E, c = data.scaling
-    rho_vec = _rho_vector(loop.rho, row_type)
-    chk = _check(data, rho_vec, bounds, loop.it, settings)
-    z, y = _slack_dual(loop.it.v, rho_vec, bounds)
+    z, y = _slack_dual(loop.it.v, _rho_vector(loop.rho, row_type), bounds)
     status = jnp.where(loop.status < 0, Status.MAX_ITER_REACHED, loop.status).astype(jnp.int32)
     return Solution(x=D * loop.it.x, y=E * y / c, z=z / E, status=status,
                     iterations=loop.iterations, objective=_objective(data, bounds, loop.it.x),
-                    prim_res=chk.prim_res, dual_res=chk.dual_res)
+                    prim_res=loop.prim_res, dual_res=loop.dual_res)
 
 
 def _take(problem: _Problem, loop: _Loop, index, batch: int) -> tuple[_Problem, _Loop]:
@@ -766,7 +773,7 @@ def _finish(problem: _Problem, loop: _Loop, settings: Settings, shared: bool, ba
     tail = int(batch * settings.tail_fraction)
     split = 0 < tail < batch and (first_level or tail >= MIN_TAIL)
     loop = _run(problem, loop, settings, shared, until_running=tail if split else 0)
-    result = _result(problem, loop, settings)
+    result = _result(problem, loop)
     if not split:
         return result
     index = jnp.argsort(loop.status >= 0, stable=True)[:tail]      # the running ones first
@@ -803,8 +810,9 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
     kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
     status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
-    loop = _Loop(_Iterate(xs, v0), rho, kkt_inv, status0,
-                 jnp.zeros(batch, jnp.int32), jnp.zeros((), jnp.int32))
+    no_residual = jnp.zeros(batch, q.dtype)
+    loop = _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
+                 jnp.zeros((), jnp.int32), no_residual, no_residual)
 
     result = _finish(problem, loop, settings, shared, batch, first_level=True)
     return jax.tree.map(lambda a: a.T, result)

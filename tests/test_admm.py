@@ -228,6 +228,36 @@ def test_the_iteration_cap_holds_whether_or_not_it_ends_a_whole_check_interval(m
     assert not np.allclose(chunked.x, shorter.x, rtol=1e-9, atol=1e-9)
 
 
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_reported_residuals_are_those_of_the_returned_solution(shared):
+    """prim_res and dual_res are ‖Ax − z‖∞ and ‖Px + q + Aᵀy‖∞ of the returned x, y, z
+    (recomputed in numpy), for problems stopped at the iteration cap (ρ adapted on the way, a
+    tail split off) and for converged ones; a problem stopped before its first check reports
+    zeros."""
+    rng = np.random.default_rng(12)
+    problems = [random_feasible_qp(rng, 10, 14) for _ in range(40)]
+    P, q, A, l, u = stack(problems)
+    if shared:   # one feasible set, a cost per problem
+        P, A, l, u = P[0], A[0], l[0], u[0]
+        q = rng.normal(size=q.shape) * rng.uniform(0.1, 30.0, size=(len(problems), 1))
+    q[0, 0] = np.nan
+    with jax.enable_x64(True):
+        sol = admm.solve(P, q, A, l, u, max_iter=60, check_termination=5,
+                         adaptive_rho_interval=10, tail_fraction=0.25)
+    status = admm.status_name(sol.status)
+    assert status[0] == "non_finite_input"
+    assert 5 <= np.sum(status == "solved") and 5 <= np.sum(status == "max_iter_reached")
+    assert float(sol.prim_res[0]) == 0.0 and float(sol.dual_res[0]) == 0.0
+    for i in range(1, len(problems)):
+        Pi, Ai = (P, A) if shared else (P[i], A[i])
+        x, y, z = (np.asarray(a[i]) for a in (sol.x, sol.y, sol.z))
+        prim = np.max(np.abs(Ai @ x - z))
+        dual = np.max(np.abs(Pi @ x + q[i] + Ai.T @ y))
+        assert float(sol.prim_res[i]) == pytest.approx(prim, rel=1e-6, abs=1e-9)
+        assert float(sol.dual_res[i]) == pytest.approx(dual, rel=1e-6, abs=1e-9)
+
+
 def test_block_diagonal_constraints_match_dense():
     rng = np.random.default_rng(6)
     k, r, c = 4, 3, 2
