@@ -530,7 +530,8 @@ def _inf(x):
 def _infeasibility(data, bounds, delta_x, delta_y, settings):
     """OSQP's certificates of primal and dual infeasibility from the last iteration's steps.
 
-    The matrix products are only computed when some problem passes the cheap tests first.
+    The expensive products (Aᵀδy; Pδx, a matrix product in shared mode) are only computed
+    when some problem passes the cheaper tests first.
     """
     D, E, c = data.scaling
     # Primal infeasibility: δy projected on the polar of the recession cone of [l, u], with
@@ -556,12 +557,13 @@ def _infeasibility(data, bounds, delta_x, delta_y, settings):
     tol = settings.eps_dual_inf * dx_norm
     dual_candidate = (dx_norm > DIVISION_TOL) & (jnp.sum(bounds.q * delta_x, axis=0) < -c * tol)
 
-    def dual_test():
-        Adx = _a_matvec(data.A, delta_x) / E
-        in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)), axis=0)
-        return dual_candidate & in_cone & (_inf(_matmul(data.P, delta_x) / D) < c * tol)
-
-    dual = jax.lax.cond(jnp.any(dual_candidate), dual_test, lambda: dual_candidate)
+    Adx = _a_matvec(data.A, delta_x) / E
+    in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)), axis=0)
+    dual_candidate = dual_candidate & in_cone
+    dual = jax.lax.cond(
+        jnp.any(dual_candidate),
+        lambda: dual_candidate & (_inf(_matmul(data.P, delta_x) / D) < c * tol),
+        lambda: dual_candidate)
     return primal, dual
 
 
