@@ -205,7 +205,7 @@ class Solution:
       iterations: [...] int32 ADMM iterations run.
       objective: [...] 1/2 xᵀPx + qᵀx at x.
       prim_res: [...] ‖Ax − z‖∞ at x (0 for a problem stopped before its first check: invalid
-        input, crossed bounds, a non-convex P).
+        input, crossed bounds, a P found non-convex at the start).
       dual_res: [...] ‖Px + q + Aᵀy‖∞ at x (likewise).
     """
 
