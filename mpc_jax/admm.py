@@ -711,8 +711,8 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
                            jnp.where(primal_infeasible, Status.PRIMAL_INFEASIBLE,
                                      jnp.where(dual_infeasible, Status.DUAL_INFEASIBLE, -1)))
         status = jnp.where(running, status, loop.status).astype(jnp.int32)
-        prim_res = jnp.where(running, chk.prim_res, loop.prim_res)
-        dual_res = jnp.where(running, chk.dual_res, loop.dual_res)
+        prim_res, dual_res = _masked(running, (chk.prim_res, chk.dual_res),
+                                     (loop.prim_res, loop.dual_res))
         if not settings.adaptive_rho:
             return _Loop(it, loop.rho, loop.kkt_inv, status, iterations, count, prim_res,
                          dual_res)

@@ -228,7 +228,6 @@ def test_the_iteration_cap_holds_whether_or_not_it_ends_a_whole_check_interval(m
     assert not np.allclose(chunked.x, shorter.x, rtol=1e-9, atol=1e-9)
 
 
-
 @pytest.mark.parametrize("shared", [False, True])
 def test_reported_residuals_are_those_of_the_returned_solution(shared):
     """prim_res and dual_res are ‖Ax − z‖∞ and ‖Px + q + Aᵀy‖∞ of the returned x, y, z
