@@ -436,7 +436,8 @@ def _ruiz(P, A, q, iterations, shared):
         """[n, b] max_i |c·D_i·P_ij·D_j| of each column j."""
         return c * D * jnp.max(magnitude * D.T[:, :, None], axis=1).T
 
-    for _ in range(iterations):
+    def one(_, carry):
+        A, D, E, c = carry
         d = 1.0 / jnp.sqrt(_limit(jnp.maximum(p_col_norms(D, c), _a_col_norms(A))))
         e = 1.0 / jnp.sqrt(_limit(_a_row_norms(A)))
         A = _a_scale(A, e, d)
@@ -445,7 +446,10 @@ def _ruiz(P, A, q, iterations, shared):
         q_norm = jnp.max(jnp.abs(D * q), axis=0)
         q_norm = jnp.mean(q_norm, keepdims=True) if shared else q_norm
         gamma = 1.0 / _limit(jnp.maximum(mean_col, _limit(c * q_norm)))
-        c = c * gamma
+        return A, D, E, c * gamma
+
+    # A loop, not unrolled: each of the planner's solve sizes compiles its own copy.
+    A, D, E, c = jax.lax.fori_loop(0, iterations, one, (A, D, E, c))
     P = c[:, None, None] * D.T[:, :, None] * P * D.T[:, None, :]
     return P, A, _Scaling(D, E, c)
 
