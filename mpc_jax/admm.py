@@ -549,11 +549,8 @@ def _infeasibility(data, bounds, delta_x, delta_y, settings):
     support = jnp.sum(jnp.where(upper_inf, 0.0, bounds.u) * jnp.maximum(dy, 0.0)
                       + jnp.where(lower_inf, 0.0, bounds.l) * jnp.minimum(dy, 0.0), axis=0)
     primal_candidate = (dy_norm > DIVISION_TOL) & (support < -settings.eps_prim_inf * dy_norm)
-    primal = jax.lax.cond(
-        jnp.any(primal_candidate),
-        lambda: primal_candidate & (_inf(_a_rmatvec(data.A, dy) / D)
-                                    < settings.eps_prim_inf * dy_norm),
-        lambda: primal_candidate)
+    primal = _confirmed(primal_candidate, lambda: _inf(_a_rmatvec(data.A, dy) / D)
+                        < settings.eps_prim_inf * dy_norm)
 
     # Dual infeasibility: a direction δx with qᵀδx < −ε‖δx‖, ‖Pδx‖ < ε‖δx‖ and Aδx in the
     # recession cone of [l, u].
@@ -564,11 +561,14 @@ def _infeasibility(data, bounds, delta_x, delta_y, settings):
     Adx = _a_matvec(data.A, delta_x) / E
     in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)), axis=0)
     dual_candidate = dual_candidate & in_cone
-    dual = jax.lax.cond(
-        jnp.any(dual_candidate),
-        lambda: dual_candidate & (_inf(_matmul(data.P, delta_x) / D) < c * tol),
-        lambda: dual_candidate)
+    dual = _confirmed(dual_candidate, lambda: _inf(_matmul(data.P, delta_x) / D) < c * tol)
     return primal, dual
+
+
+def _confirmed(candidate, test):
+    """``candidate & test()``, with ``test`` (an expensive product) run only if some problem
+    is a candidate."""
+    return jax.lax.cond(jnp.any(candidate), lambda: candidate & test(), lambda: candidate)
 
 
 def _check(data, rho_vec, bounds, it, settings):
