@@ -11,9 +11,10 @@ inputs (and VF targets) are standardised with statistics of the training split, 
 network (``input_mean`` …) and so in every checkpoint. Optax: gradient clipping, AdamW, linear
 warm-up then cosine decay. After every epoch: validation on held-out *episodes* (VF: MSE, R²,
 RMSE per depth; AP: cross-entropy, accuracy, top-3, accuracy per depth), a row of
-``metrics.csv``, the loss-curve PNG, and Orbax checkpoints in ``out/latest`` (to resume) and
-``out/best`` (lowest validation loss). The data order and dropout of epoch e are seeded by
-(seed, e), so a run resumed from ``latest`` ends with the same weights as an uninterrupted one.
+``metrics.csv`` and Orbax checkpoints in ``out/latest`` (to resume) and ``out/best`` (lowest
+validation loss); the loss-curve PNG at the end of the call (also an interrupted one). The
+data order and dropout of epoch e are seeded by (seed, e), so a run resumed from ``latest`` ends
+with the same weights as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -337,36 +338,40 @@ def fit(config: TrainConfig, data: TreeDataset, out: str, *, resume: bool = Fals
                              "trees": data.trees, "nodes": data.nodes,
                              "train_nodes": stats["nodes"]}}
     done = 0
-    for epoch in range(first_epoch, config.epochs):
-        if stop_after_epochs is not None and done >= stop_after_epochs:
-            break
-        nnx.reseed(model, default=config.seed * 100_003 + epoch)
-        model.train()
-        losses = []
-        for batch in data.batches(config.batch_size, train_filter, examples=config.examples,
-                                  shuffle=True, seed=config.seed * 100_003 + epoch):
-            losses.append(float(_train_step(model, optimizer,
-                                            {k: jnp.asarray(v) for k, v in batch.items()
-                                             if k != "depth"})))
-        validation = evaluate(model, data, val_filter)
-        row = _row(epoch, float(np.mean(losses)), validation, policy)
-        rows.append(row)
-        improved = validation["loss"] < best_loss or not np.isfinite(best_loss)
-        best_loss = min(best_loss, validation["loss"]) if np.isfinite(validation["loss"]) \
-            else best_loss
-        meta = {**meta_base, "epoch": epoch, "best_val_loss": best_loss, "history": rows}
-        if improved:
-            save(best, epoch, model, None, meta)
-        save(latest, epoch, model, optimizer, meta)
-        write_metrics(rows, out)
-        if on_epoch is not None:
-            on_epoch(row)
-        done += 1
+    try:
+        for epoch in range(first_epoch, config.epochs):
+            if stop_after_epochs is not None and done >= stop_after_epochs:
+                break
+            nnx.reseed(model, default=config.seed * 100_003 + epoch)
+            model.train()
+            losses = []
+            for batch in data.batches(config.batch_size, train_filter, examples=config.examples,
+                                      shuffle=True, seed=config.seed * 100_003 + epoch):
+                losses.append(float(_train_step(model, optimizer,
+                                                {k: jnp.asarray(v) for k, v in batch.items()
+                                                 if k != "depth"})))
+            validation = evaluate(model, data, val_filter)
+            row = _row(epoch, float(np.mean(losses)), validation, policy)
+            rows.append(row)
+            improved = validation["loss"] < best_loss or not np.isfinite(best_loss)
+            best_loss = min(best_loss, validation["loss"]) if np.isfinite(validation["loss"]) \
+                else best_loss
+            meta = {**meta_base, "epoch": epoch, "best_val_loss": best_loss, "history": rows}
+            if improved:
+                save(best, epoch, model, None, meta)
+            save(latest, epoch, model, optimizer, meta)
+            write_metrics(rows, out)
+            if on_epoch is not None:
+                on_epoch(row)
+            done += 1
+    finally:
+        if rows:        # the loss curve once a call, also when it is interrupted
+            plot_losses(rows, out)
     return rows[-1] if rows else {}
 
 
 def write_metrics(rows: list[dict], out: str) -> None:
-    """``metrics.csv`` and ``loss.png`` of the epochs so far."""
+    """``metrics.csv`` of the epochs so far (written after every epoch)."""
     columns = list(rows[0])
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
         writer = csv.writer(f)
@@ -374,6 +379,11 @@ def write_metrics(rows: list[dict], out: str) -> None:
         for row in rows:
             writer.writerow([json.dumps(row[c]) if isinstance(row[c], dict) else row[c]
                              for c in columns])
+
+
+def plot_losses(rows: list[dict], out: str) -> None:
+    """``loss.png``: the training and validation losses of the epochs so far (drawn once a
+    ``fit`` call, at its end: a figure costs more than a small epoch)."""
     policy = "val_accuracy" in rows[0]
     import matplotlib
     matplotlib.use("Agg")
