@@ -66,6 +66,14 @@ def _device_argument(parser: argparse.ArgumentParser) -> None:
                         help="JAX platform (default: JAX's choice)")
 
 
+def _compile_cache_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--compile-cache", metavar="DIR",
+                        help="persistent JAX compilation cache: a later command that compiles "
+                             "the same programs loads them from DIR instead (default: "
+                             "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/mcts-gait/jax; "
+                             "'none': off)")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mcts-gait", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"mcts-gait {__version__}")
@@ -198,6 +206,7 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="dataset folder (the same command continues it)")
     gen.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _compile_cache_argument(gen)
     gen.add_argument("--processes", type=_positive_int, default=1,
                      help="processes writing the one dataset together (jax.distributed; "
                           "start one per process with its --process-id; default: 1)")
@@ -251,6 +260,7 @@ def _parser() -> argparse.ArgumentParser:
                                  "finished runs still enter the results): one experiment "
                                  "split over machines or devices")
     _device_argument(experiment)
+    _compile_cache_argument(experiment)
     run = commands.add_parser("run", help="closed-loop walking in MuJoCo (the demo)")
     run.add_argument("--config", metavar="YAML",
                      help=f"run config: a path, or a shipped config's name "
@@ -273,6 +283,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override one config key, e.g. --set sim.trot_frequency=2.0")
     _device_argument(run)
+    _compile_cache_argument(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -306,6 +317,40 @@ def _select_device(device: str | None) -> None:
             reason = f"JAX found {found[0].platform}"
         if not found or (device == "gpu" and found[0].platform != "gpu"):
             raise UsageError(f"--device {device}: no such device here ({reason})")
+
+
+def default_compile_cache() -> str:
+    """The compilation cache of ``run``, ``generate`` and ``experiment`` unless told otherwise:
+    $JAX_COMPILATION_CACHE_DIR, else ``mcts-gait/jax`` in $XDG_CACHE_HOME (``~/.cache``)."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mcts-gait", "jax")
+
+
+def _use_compile_cache(choice: str | None) -> None:
+    """Points JAX's persistent compilation cache at ``choice`` (a folder, 'none' for no
+    cache, None for :func:`default_compile_cache`); before JAX compiles anything. A program
+    compiled in more than a second is stored there, keyed by its HLO, the compiler options and
+    the JAX version and device, so a later process that builds the same planner loads it: the
+    demo's 39 s of compiling become 9 s of tracing on a 2-core CPU, and each run of an
+    experiment after the first of its setting starts at once."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+    if choice == "none":
+        path = None
+    else:
+        path = os.path.abspath(os.path.expanduser(choice or default_compile_cache()))
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as err:
+            raise UsageError(f"--compile-cache {path}: cannot create it ({err.strerror})") \
+                from None
+        if not os.access(path, os.W_OK):
+            raise UsageError(f"--compile-cache {path}: not writable")
+    if jax.config.jax_compilation_cache_dir != path:
+        compilation_cache.reset_cache()            # a process that compiled before: re-read
+        jax.config.update("jax_compilation_cache_dir", path)
 
 
 def check_output_folder(path: str, option: str = "--out") -> None:
@@ -498,6 +543,8 @@ def _dispatch(args) -> int:
     os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)        # before JAX starts a backend
     _start_processes(args)
     _select_device(getattr(args, "device", None))
+    if args.command in ("run", "generate", "experiment"):
+        _use_compile_cache(args.compile_cache)
     from mpc_jax.config import ConfigError
     try:
         if args.command == "dataset":

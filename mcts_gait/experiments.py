@@ -205,12 +205,13 @@ def run_folder(out: str, name: str, setting: Setting, phase: float) -> str:
 def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
         networks: dict | None = None, protocol: Protocol | None = None,
         overrides: tuple[str, ...] = (), only: tuple[str, ...] | None = None,
-        device: str | None = None) -> dict:
+        device: str | None = None, compile_cache: str | None = None) -> dict:
     """Runs (or continues) experiment ``name``; returns its summary (also written to disk).
 
     ``only``: run just the settings of these labels (ValueError names the labels if one is
     unknown); the summary still holds every setting's finished runs. ``device``: each run's
-    JAX platform ('cpu', 'gpu'; default: JAX's choice).
+    JAX platform ('cpu', 'gpu'; default: JAX's choice); ``compile_cache``: each run's
+    ``--compile-cache`` (default: its default, so the runs of a setting compile once).
     """
     protocol = protocol_for(name, protocol or (QUICK if quick else PAPER))
     settings = EXPERIMENTS[name](quick, networks or {})
@@ -231,7 +232,7 @@ def run(name: str, out: str, *, quick: bool = False, jobs: int = 1,
             items = [*protocol.overrides(phase), *setting.overrides, *overrides]
             commands.append((f"{setting.label} phase {phase:g}", run_command(
                 folder, setting.planner, items, protocol.duration, setting.checkpoint,
-                device=device), folder))
+                device=device, compile_cache=compile_cache), folder))
             cpu_minutes += expected_minutes(setting, protocol)
             if setting.planner == "mcts":
                 gpu_minutes += expected_minutes(setting, protocol, "gpu")
@@ -355,7 +356,8 @@ def main(args) -> int:
     summary = run(args.name, args.out, quick=args.quick, jobs=args.jobs, networks=networks,
                   protocol=protocol,
                   overrides=tuple(args.set or ()),
-                  only=tuple(args.settings) if args.settings else None, device=args.device)
+                  only=tuple(args.settings) if args.settings else None, device=args.device,
+                  compile_cache=args.compile_cache)
     print(f"{'setting':<14} {'runs':>4} {'falls':>5} {'pushes':>6} {'recov':>5} "
           f"{'recovery s':>10} {'peak v_y':>8} {'P̃':>8} {'± std':>6} {'predicted':>9} "
           f"{'plan ms':>8}")

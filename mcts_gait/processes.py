@@ -11,13 +11,17 @@ from collections.abc import Sequence
 
 def run_command(out: str, planner: str | None, overrides: Sequence[str],
                 duration: float | None = None, checkpoint: str | None = None,
-                seed: int = 0, device: str | None = None) -> list[str]:
+                seed: int = 0, device: str | None = None,
+                compile_cache: str | None = None) -> list[str]:
     """The ``mcts-gait run`` command line of one run writing into ``out`` (on JAX's default
-    device unless ``device``, 'cpu' or 'gpu', is given)."""
+    device unless ``device``, 'cpu' or 'gpu', is given; with its ``--compile-cache`` if
+    given)."""
     command = [sys.executable, "-m", "mcts_gait.cli", "run", "--out", out, "--no-progress",
                "--seed", str(seed)]
     if device is not None:
         command += ["--device", device]
+    if compile_cache is not None:
+        command += ["--compile-cache", compile_cache]
     if planner is not None:
         command += ["--planner", planner]
     if checkpoint is not None:

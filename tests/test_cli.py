@@ -67,6 +67,7 @@ BAD_INPUTS = [
     (["run", "--out", "{file}/below"], "cannot write there"),
     (["run", "--viewer"], "--viewer needs a display"),
     (["run", "--seed", "-1"], "--seed: must be at least 0, got -1"),
+    (["run", "--compile-cache", "{file}/below"], "--compile-cache {cwd}/a_file/below: cannot"),
     (["run", "--set", "model=nowhere/robot.xml"], "robot model not found: {cwd}/nowhere/robot.xml"),
     (["bench", "qp", "--batch", "0"], "--batch: must be at least 1, got 0"),
     (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
@@ -169,6 +170,43 @@ def _wait_for_line(process, fragment: str, timeout: float) -> None:
             raise AssertionError(f"the run ended before printing {fragment!r}: "
                                  f"{process.stderr.read()}")
     raise AssertionError(f"no {fragment!r} within {timeout} s")
+
+
+def test_a_second_run_loads_every_program_from_the_compile_cache(tmp_path):
+    """``--compile-cache DIR``: the first run stores its compiled programs there (all of them:
+    JAX's one-second threshold is lowered to 0 here), and the same run again adds or rewrites
+    no entry — it loaded every program, so nothing in them defeats the cache. ``none`` stores
+    nothing, even where the environment names a cache for JAX."""
+    cache, elsewhere = tmp_path / "cache", tmp_path / "elsewhere"
+    env = dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+
+    def run(name, choice, **extra_env):
+        subprocess.run([sys.executable, "-m", "mcts_gait.cli", "run", "--planner", "trot",
+                        "--duration", "0.7", "--set", "sim.push.force=0", "--no-progress",
+                        "--compile-cache", choice, "--out", str(tmp_path / name)],
+                       env={**env, **extra_env}, check=True, capture_output=True, timeout=600)
+
+    def entries():
+        return {name: os.stat(cache / name).st_mtime_ns for name in os.listdir(cache)}
+
+    run("first", str(cache))
+    stored = entries()
+    assert len(stored) > 10, stored
+    run("second", str(cache))
+    assert entries() == stored
+    run("off", "none", JAX_COMPILATION_CACHE_DIR=str(elsewhere))
+    assert not elsewhere.exists() or not os.listdir(elsewhere)
+
+
+def test_the_default_compile_cache_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.default_compile_cache() == str(tmp_path / "xdg" / "mcts-gait" / "jax")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cli.default_compile_cache() == str(tmp_path / ".cache" / "mcts-gait" / "jax")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    assert cli.default_compile_cache() == str(tmp_path / "jax")
 
 
 def test_ctrl_c_mid_simulation_writes_the_partial_run(tmp_path):
