@@ -330,24 +330,27 @@ def default_compile_cache() -> str:
 
 def _use_compile_cache(choice: str | None) -> None:
     """Points JAX's persistent compilation cache at ``choice`` (a folder, 'none' for no
-    cache, None for :func:`default_compile_cache`); before JAX compiles anything. A program
-    compiled in more than a second is stored there, keyed by its HLO, the compiler options and
-    the JAX version and device, so a later process that builds the same planner loads it: the
-    demo's 39 s of compiling become 9 s of tracing on a 2-core CPU, and each run of an
-    experiment after the first of its setting starts at once."""
+    cache, None for :func:`default_compile_cache`, or none with a warning where that folder
+    cannot be made); before JAX compiles anything. A program compiled in more than a second is
+    stored there, keyed by its HLO, the compiler options, the JAX version and the device, so a
+    later process that builds the same planner loads it: the demo's 39 s of compiling become
+    9 s on a 2-core CPU, and the runs of an experiment's setting after the first load theirs."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache
-    if choice == "none":
-        path = None
-    else:
+    path = None
+    if choice != "none":
         path = os.path.abspath(os.path.expanduser(choice or default_compile_cache()))
         try:
             os.makedirs(path, exist_ok=True)
+            if not os.access(path, os.W_OK):
+                raise PermissionError(13, "not writable")
         except OSError as err:
-            raise UsageError(f"--compile-cache {path}: cannot create it ({err.strerror})") \
-                from None
-        if not os.access(path, os.W_OK):
-            raise UsageError(f"--compile-cache {path}: not writable")
+            if choice is not None:
+                raise UsageError(f"--compile-cache {path}: cannot write there "
+                                 f"({err.strerror})") from None
+            print(f"mcts-gait: no compilation cache ({path}: {err.strerror}); pass "
+                  f"--compile-cache DIR", file=sys.stderr)
+            path = None
     if jax.config.jax_compilation_cache_dir != path:
         compilation_cache.reset_cache()            # a process that compiled before: re-read
         jax.config.update("jax_compilation_cache_dir", path)

@@ -67,7 +67,8 @@ BAD_INPUTS = [
     (["run", "--out", "{file}/below"], "cannot write there"),
     (["run", "--viewer"], "--viewer needs a display"),
     (["run", "--seed", "-1"], "--seed: must be at least 0, got -1"),
-    (["run", "--compile-cache", "{file}/below"], "--compile-cache {cwd}/a_file/below: cannot"),
+    (["run", "--compile-cache", "{file}/below"],
+     "--compile-cache {cwd}/a_file/below: cannot write"),
     (["run", "--set", "model=nowhere/robot.xml"], "robot model not found: {cwd}/nowhere/robot.xml"),
     (["bench", "qp", "--batch", "0"], "--batch: must be at least 1, got 0"),
     (["bench", "qp", "--repeats", "0"], "--repeats: must be at least 1"),
@@ -207,6 +208,21 @@ def test_the_default_compile_cache_follows_the_environment(monkeypatch, tmp_path
     assert cli.default_compile_cache() == str(tmp_path / ".cache" / "mcts-gait" / "jax")
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
     assert cli.default_compile_cache() == str(tmp_path / "jax")
+
+
+def test_an_unwritable_default_compile_cache_warns_and_runs_without(monkeypatch, capsys,
+                                                                    tmp_path):
+    import jax
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", os.path.join(_plain_file(tmp_path), "cache"))
+    try:
+        cli._use_compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir is None
+    finally:
+        cli._use_compile_cache(before if before is not None else "none")
+    assert jax.config.jax_compilation_cache_dir == before
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mcts-gait: no compilation cache"), lines
 
 
 def test_ctrl_c_mid_simulation_writes_the_partial_run(tmp_path):
