@@ -341,15 +341,12 @@ def _use_compile_cache(choice: str | None) -> None:
     if choice != "none":
         path = os.path.abspath(os.path.expanduser(choice or default_compile_cache()))
         try:
-            os.makedirs(path, exist_ok=True)
-            if not os.access(path, os.W_OK):
-                raise PermissionError(13, "not writable")
-        except OSError as err:
+            check_output_folder(path, "--compile-cache")
+        except UsageError as err:
             if choice is not None:
-                raise UsageError(f"--compile-cache {path}: cannot write there "
-                                 f"({err.strerror})") from None
-            print(f"mcts-gait: no compilation cache ({path}: {err.strerror}); pass "
-                  f"--compile-cache DIR", file=sys.stderr)
+                raise
+            print(f"mcts-gait: no compilation cache ({err}); pass --compile-cache DIR",
+                  file=sys.stderr)
             path = None
     if jax.config.jax_compilation_cache_dir != path:
         compilation_cache.reset_cache()            # a process that compiled before: re-read
