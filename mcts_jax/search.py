@@ -232,28 +232,30 @@ class _Search(NamedTuple):
 def select(tree: Tree, exploration: float) -> jax.Array:
     """Index of the node to expand next: the LCB descent from the root (see the module doc).
 
-    The descent takes at most ``depth_limit`` steps, so it is a loop of that many (static)
-    steps that stays put once it reaches a node it cannot descend from: no data-dependent loop
-    condition, which on a GPU would cost a device-to-host copy per step."""
+    Every node's child of lowest LCB is computed at once (one pass over the [C, 16] children),
+    then the descent follows those pointers for ``depth_limit`` static steps, staying put at a
+    node it cannot descend from: no data-dependent loop condition (which on a GPU would cost a
+    device-to-host copy per step), and no chain of small per-step kernels."""
     means = tree.mean_cost()
+    kids = tree.children
+    safe = jnp.maximum(kids, 0)
+    usable = (kids >= 0) & ~tree.dead_end[safe]
+    normalised = means[safe] / jnp.maximum(jnp.abs(means), 1e-9)[:, None]
+    bonus = exploration * jnp.sqrt(jnp.log(jnp.maximum(tree.visits, 1))[:, None] /
+                                   jnp.maximum(tree.visits[safe], 1))
+    lcb = jnp.where(usable, normalised - bonus, jnp.inf)
+    best = jnp.take_along_axis(safe, jnp.argmin(lcb, axis=1)[:, None], axis=1)[:, 0]
+    descend = tree.expanded & ~tree.dead_end & (tree.depth < tree.depth_limit)
+    return _descend(tree, jnp.where(descend, best, jnp.arange(tree.capacity)))
 
-    def lcb_child(node):
-        kids = tree.children[node]
-        safe = jnp.maximum(kids, 0)
-        usable = (kids >= 0) & ~tree.dead_end[safe]
-        normalised = means[safe] / jnp.maximum(jnp.abs(means[node]), 1e-9)
-        bonus = exploration * jnp.sqrt(jnp.log(jnp.maximum(tree.visits[node], 1)) /
-                                       jnp.maximum(tree.visits[safe], 1))
-        return safe[jnp.argmin(jnp.where(usable, normalised - bonus, jnp.inf))]
 
-    def descend(node):
-        return tree.expanded[node] & ~tree.dead_end[node] & (tree.depth[node] < tree.depth_limit)
-
-    def step(_, node):
-        return jnp.where(descend(node), lcb_child(node), node)
-
-    return jax.lax.fori_loop(0, tree.depth_limit, step,
-                             jnp.asarray(Tree.ROOT_INDEX, jnp.int32), unroll=True)
+def _descend(tree: Tree, next_node: jax.Array) -> jax.Array:
+    """The node reached from the root by following ``next_node`` [C] (each node's successor;
+    itself where the descent stops) for ``depth_limit`` steps."""
+    node = jnp.asarray(Tree.ROOT_INDEX, jnp.int32)
+    for _ in range(tree.depth_limit):
+        node = next_node[node]
+    return node
 
 
 class Candidates(NamedTuple):
@@ -302,33 +304,36 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
     flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
     scores = evaluator(params, key, root, flat(kids.sequences), flat(feasible))
     cost = jnp.where(jnp.isfinite(scores.cost), scores.cost, jnp.finfo(jnp.float32).max / 1e6)
-    per_node = jax.tree.map(lambda a: a.reshape((nodes.shape[0], contact.NUM_CONTACTS)
-                                                + a.shape[1:]),
-                            scores._replace(cost=cost, qps=jnp.zeros(cost.shape, jnp.int32)))
+    scores = scores._replace(cost=cost)
+    tree = _add_children(tree, kids, scores, nodes=nodes, active=active, feasible=feasible)
+    per_node = jnp.where(feasible, cost.reshape(feasible.shape), 0.0).sum(axis=1)
     for k in range(nodes.shape[0]):
-        one = jax.tree.map(lambda a, k=k: a[k], (kids, per_node))
-        tree = _add_children(tree, one, node=nodes[k], active=active[k])
+        tree = backpropagate(tree, jnp.where(active[k], nodes[k], Tree.NO_PARENT),
+                             jnp.sum(feasible[k]), per_node[k])
     return tree, scores.qps
 
 
-def _add_children(tree: Tree, one: tuple[Candidates, evaluators.Evaluation], *,
-                  node: jax.Array, active: jax.Array) -> Tree:
-    """Writes the scored candidate children of ``node`` into the tree and backpropagates; an
-    inactive ``node`` changes nothing (its writes are dropped: no data-dependent branch)."""
-    kids, scores = one
-    feasible = kids.feasible & active
-    actions = jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32)
-    count = jnp.sum(feasible)
-    slots = jnp.where(feasible, tree.node_count + jnp.cumsum(feasible) - 1, tree.capacity)
-    target = jnp.where(active, node, tree.capacity)
-    tree = dataclasses.replace(
+def _add_children(tree: Tree, kids: Candidates, scores: evaluators.Evaluation, *,
+                  nodes: jax.Array, active: jax.Array, feasible: jax.Array) -> Tree:
+    """Writes the ``feasible`` [K, 16] scored candidate children of ``nodes`` [K] into the tree,
+    in slots numbered node by node, and marks the ``active`` [K] nodes expanded (a dead end if
+    none of its candidates is feasible); an inactive node changes nothing (its writes are
+    dropped: no data-dependent branch)."""
+    K = nodes.shape[0]
+    flat = feasible.reshape(-1)
+    slots = jnp.where(flat, tree.node_count + jnp.cumsum(flat) - 1, tree.capacity)
+    targets = jnp.where(active, nodes, tree.capacity)
+    actions = jnp.tile(jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32), K)
+    flat_kids = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]),
+                             (kids.states, kids.sequences))
+    return dataclasses.replace(
         tree,
-        parent=update(tree.parent, jnp.broadcast_to(node, slots.shape), slots),
+        parent=update(tree.parent, jnp.repeat(nodes, contact.NUM_CONTACTS), slots),
         action=update(tree.action, actions, slots),
-        depth=update(tree.depth, jnp.broadcast_to(kids.depth + 1, slots.shape), slots),
-        sequence=update(tree.sequence, kids.sequences, slots),
+        depth=update(tree.depth, jnp.repeat(kids.depth + 1, contact.NUM_CONTACTS), slots),
+        sequence=update(tree.sequence, flat_kids[1], slots),
         state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state,
-                           kids.states),
+                           flat_kids[0]),
         visits=update(tree.visits, jnp.ones_like(slots), slots),
         cost_sum=update(tree.cost_sum, scores.cost, slots),
         rollout_cost=update(tree.rollout_cost, scores.rollout_cost, slots),
@@ -336,14 +341,12 @@ def _add_children(tree: Tree, one: tuple[Candidates, evaluators.Evaluation], *,
         node_cost=update(tree.node_cost, scores.cost, slots),
         completion=update(tree.completion, scores.completion, slots),
         completion_cost=update(tree.completion_cost, scores.completion_cost, slots),
-        children=tree.children.at[target].set(jnp.where(feasible, slots, Tree.UNVISITED),
-                                              mode="drop"),
-        expanded=tree.expanded.at[target].set(True, mode="drop"),
-        dead_end=tree.dead_end.at[target].set(count == 0, mode="drop"),
-        node_count=tree.node_count + count,
+        children=tree.children.at[targets].set(
+            jnp.where(feasible, slots.reshape(feasible.shape), Tree.UNVISITED), mode="drop"),
+        expanded=tree.expanded.at[targets].set(True, mode="drop"),
+        dead_end=tree.dead_end.at[targets].set(~jnp.any(feasible, axis=1), mode="drop"),
+        node_count=tree.node_count + jnp.sum(flat),
     )
-    return backpropagate(tree, jnp.where(active, node, Tree.NO_PARENT), count,
-                         jnp.sum(jnp.where(feasible, scores.cost, 0.0)))
 
 
 def backpropagate(tree: Tree, node: jax.Array, visits: jax.Array, cost: jax.Array) -> Tree:
@@ -351,45 +354,38 @@ def backpropagate(tree: Tree, node: jax.Array, visits: jax.Array, cost: jax.Arra
     ancestor all of whose children are dead ends becomes one too. A ``node`` of NO_PARENT
     changes nothing.
 
-    The path to the root holds at most ``depth_limit + 1`` nodes: a loop of that many (static)
-    steps, whose writes past the root are dropped (see :func:`select`)."""
-    def step(_, carry):
-        tree, node = carry
-        safe = jnp.maximum(node, 0)
-        target = jnp.where(node >= 0, node, tree.capacity)          # past the root: dropped
-        kids = tree.children[safe]
-        dead = tree.expanded[safe] & jnp.all((kids < 0) | tree.dead_end[jnp.maximum(kids, 0)])
-        tree = dataclasses.replace(
-            tree, visits=tree.visits.at[target].add(visits, mode="drop"),
-            cost_sum=tree.cost_sum.at[target].add(cost, mode="drop"),
-            dead_end=tree.dead_end.at[target].set(dead, mode="drop"))
-        return tree, jnp.where(node >= 0, tree.parent[safe], Tree.NO_PARENT)
-
-    tree, _ = jax.lax.fori_loop(0, tree.depth_limit + 1, step, (tree, node), unroll=True)
-    return tree
+    The path to the root holds at most ``depth_limit + 1`` nodes (NO_PARENT past the root, whose
+    writes are dropped), all written at once: the i-th node of the path is a dead end if it is
+    expanded, its children off the path are dead ends (or absent) and the (i−1)-th node is one."""
+    path = [jnp.asarray(node, jnp.int32)]
+    for _ in range(tree.depth_limit):
+        path.append(jnp.where(path[-1] >= 0, tree.parent[jnp.maximum(path[-1], 0)],
+                              Tree.NO_PARENT))
+    below = jnp.stack([jnp.asarray(tree.capacity, jnp.int32)] + path[:-1])   # the path's child
+    path = jnp.stack(path)                                                    # [depth_limit + 1]
+    safe = jnp.maximum(path, 0)
+    kids = tree.children[safe]                                                # [·, 16]
+    settled = (kids < 0) | tree.dead_end[jnp.maximum(kids, 0)] | (kids == below[:, None])
+    own = tree.expanded[safe] & jnp.all(settled, axis=1)
+    dead = jnp.cumsum(~own) == 0
+    target = jnp.where(path >= 0, path, tree.capacity)       # past the root: dropped
+    return dataclasses.replace(
+        tree, visits=tree.visits.at[target].add(visits, mode="drop"),
+        cost_sum=tree.cost_sum.at[target].add(cost, mode="drop"),
+        dead_end=tree.dead_end.at[target].set(dead, mode="drop"))
 
 
 def best_sequence(tree: Tree) -> tuple[jax.Array, jax.Array]:
     """(sequence [H] contact indices, node): greedy path of lowest mean cost, completed by the
     cheapest rollout of its deepest node."""
     means = tree.mean_cost()
-
-    def child(node):
-        kids = tree.children[node]
-        safe = jnp.maximum(kids, 0)
-        usable = (kids >= 0) & ~tree.dead_end[safe]
-        return safe[jnp.argmin(jnp.where(usable, means[safe], jnp.inf))]
-
-    def descend(node):
-        kids = tree.children[node]
-        usable = (kids >= 0) & ~tree.dead_end[jnp.maximum(kids, 0)]
-        return tree.expanded[node] & jnp.any(usable) & (tree.depth[node] < tree.depth_limit)
-
-    def step(_, node):
-        return jnp.where(descend(node), child(node), node)
-
-    node = jax.lax.fori_loop(0, tree.depth_limit, step, jnp.asarray(Tree.ROOT_INDEX, jnp.int32),
-                             unroll=True)
+    kids = tree.children
+    safe = jnp.maximum(kids, 0)
+    usable = (kids >= 0) & ~tree.dead_end[safe]
+    child = jnp.take_along_axis(
+        safe, jnp.argmin(jnp.where(usable, means[safe], jnp.inf), axis=1)[:, None], axis=1)[:, 0]
+    descend = tree.expanded & jnp.any(usable, axis=1) & (tree.depth < tree.depth_limit)
+    node = _descend(tree, jnp.where(descend, child, jnp.arange(tree.capacity)))
     return tree.completion[node], node
 
 
