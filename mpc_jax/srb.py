@@ -30,6 +30,7 @@ from mpc_jax.robot import RobotParams
 
 STATE_SIZE = 12
 CONTROL_SIZE = 12
+MAX_SQUARINGS = 8      # of the matrix exponential (see transition)
 
 
 class RigidBody(NamedTuple):
@@ -143,9 +144,28 @@ def discretize(A: jax.Array, B: jax.Array, c: jax.Array,
 
 
 def transition(A: jax.Array, dt: float) -> tuple[jax.Array, jax.Array]:
-    """(e^{A dt}, ∫₀^dt e^{Aτ} dτ) for a [n, n] matrix A, from one 2n×2n matrix exponential."""
+    """(e^{A dt}, ∫₀^dt e^{Aτ} dτ) for a [n, n] matrix A, from one 2n×2n matrix exponential.
+
+    The exponential is a Taylor polynomial of M / 2^s (‖M / 2^s‖₁ ≤ 1/2; order 8 in float32,
+    14 in float64, so the truncation is below the precision) squared s times, with s ≤
+    ``MAX_SQUARINGS`` chosen from the norm; the squarings are a static sequence of selected
+    products, so the program has no loop or branch (``jax.scipy.linalg.expm`` evaluates
+    several Padé orders and runs three loops, each a device round trip per trip on a GPU).
+    Its error is that of ``expm`` (tested against SciPy's) for ‖M‖₁ up to 2^(MAX_SQUARINGS − 1)
+    = 128, far beyond an SRB model's (‖A dt‖₁ is about dt); above, the result is NaN (a QP built
+    from it is reported non-finite), not a silently wrong model."""
     n = A.shape[-1]
     top = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], axis=-1)
-    augmented = jnp.concatenate([top, jnp.zeros((n, 2 * n), A.dtype)], axis=-2) * dt
-    exp = jax.scipy.linalg.expm(augmented)
+    M = jnp.concatenate([top, jnp.zeros((n, 2 * n), A.dtype)], axis=-2) * dt
+    norm = jnp.max(jnp.sum(jnp.abs(M), axis=-2))
+    squarings = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-30) / 0.5)), 0, MAX_SQUARINGS)
+    X = M / 2.0 ** squarings
+    order = 14 if A.dtype == jnp.float64 else 8
+    eye = jnp.eye(2 * n, dtype=A.dtype)
+    exp = eye + X / order
+    for k in range(order - 1, 0, -1):                                  # Horner
+        exp = eye + (X @ exp) / k
+    for i in range(MAX_SQUARINGS):
+        exp = jnp.where(i < squarings, exp @ exp, exp)
+    exp = jnp.where(norm <= 2.0 ** (MAX_SQUARINGS - 1), exp, jnp.nan)
     return exp[:n, :n], exp[:n, n:]

@@ -120,3 +120,32 @@ def test_zero_order_hold_is_exact_for_a_linear_system():
         x0, u = jnp.array([0.3, -0.2]), jnp.array([0.5])
         exact = jax.jit(lambda x: rk4(lambda x: A @ x + B @ u + c, x, 0.1, 400))(x0)
         np.testing.assert_allclose(Ad @ x0 + Bd @ u + cd, exact, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.04, 1.0, 10.0, 60.0])
+def test_the_transition_matches_scipy_expm(scale):
+    """(e^{A dt}, ∫₀^dt e^{Aτ} dτ) against SciPy's expm of the augmented matrix, in float64
+    and float32, for ‖A dt‖₁ from 1e-4 to about 100 (its squarings: 0 to 8)."""
+    import scipy.linalg
+    rng = np.random.default_rng(round(scale * 1000))
+    A, dt, n = rng.normal(size=(12, 12)) * scale, 0.04, 12
+    augmented = np.zeros((2 * n, 2 * n))
+    augmented[:n, :n], augmented[:n, n:] = A, np.eye(n)
+    exp = scipy.linalg.expm(augmented * dt)
+    expected = (exp[:n, :n], exp[:n, n:])
+    for x64, rtol in ((True, 1e-12), (False, 2e-5)):
+        with jax.enable_x64(x64):
+            dtype = jnp.float64 if x64 else jnp.float32
+            result = jax.jit(srb.transition, static_argnums=1)(jnp.asarray(A, dtype), dt)
+        for got, want in zip(result, expected, strict=True):
+            assert got.dtype == dtype
+            error = np.max(np.abs(np.asarray(got, np.float64) - want)) / np.max(np.abs(want))
+            assert error < rtol, (x64, error)
+
+
+def test_a_transition_beyond_the_squarings_is_nan_not_wrong():
+    A = np.diag(np.full(12, 4e3))                      # ‖A dt‖₁ = 160 > 2^(MAX_SQUARINGS − 1)
+    Ad, integral = srb.transition(jnp.asarray(A, jnp.float32), 0.04)
+    assert np.all(np.isnan(Ad)) and np.all(np.isnan(integral))
+    Ad, _ = srb.transition(jnp.asarray(A / 2, jnp.float32), 0.04)    # 80: still exact
+    np.testing.assert_allclose(np.diag(Ad), np.exp(80.0), rtol=1e-4)
