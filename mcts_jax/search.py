@@ -240,7 +240,8 @@ def select(tree: Tree, exploration: float) -> jax.Array:
     kids = tree.children
     safe = jnp.maximum(kids, 0)
     usable = (kids >= 0) & ~tree.dead_end[safe]
-    normalised = means[safe] / jnp.maximum(jnp.abs(means), 1e-9)[:, None]
+    scale = jnp.where(jnp.isfinite(means), jnp.maximum(jnp.abs(means), 1e-9), 1.0)  # no NaN
+    normalised = means[safe] / scale[:, None]                 # in the rows of unvisited nodes
     bonus = exploration * jnp.sqrt(jnp.log(jnp.maximum(tree.visits, 1))[:, None] /
                                    jnp.maximum(tree.visits[safe], 1))
     lcb = jnp.where(usable, normalised - bonus, jnp.inf)
