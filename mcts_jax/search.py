@@ -302,8 +302,7 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
     Returns the tree and the number of QPs solved."""
     kids = jax.vmap(lambda n: candidates(tree, n, config))(nodes)               # [K, 16, …]
     feasible = kids.feasible & active[:, None]
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
-    scores = evaluator(params, key, root, flat(kids.sequences), flat(feasible))
+    scores = evaluator(params, key, root, _per_child(kids.sequences), _per_child(feasible))
     cost = jnp.where(jnp.isfinite(scores.cost), scores.cost, jnp.finfo(jnp.float32).max / 1e6)
     scores = scores._replace(cost=cost)
     tree = _add_children(tree, kids, scores, nodes=nodes, active=active, feasible=feasible)
@@ -314,6 +313,11 @@ def expand(tree: Tree, nodes: jax.Array, active: jax.Array, key: jax.Array, root
     return tree, scores.qps
 
 
+def _per_child(a: jax.Array) -> jax.Array:
+    """[K, 16, …] (per expanded node and candidate) → [K·16, …]."""
+    return a.reshape((-1,) + a.shape[2:])
+
+
 def _add_children(tree: Tree, kids: Candidates, scores: evaluators.Evaluation, *,
                   nodes: jax.Array, active: jax.Array, feasible: jax.Array) -> Tree:
     """Writes the ``feasible`` [K, 16] scored candidate children of ``nodes`` [K] into the tree,
@@ -321,20 +325,18 @@ def _add_children(tree: Tree, kids: Candidates, scores: evaluators.Evaluation, *
     none of its candidates is feasible); an inactive node changes nothing (its writes are
     dropped: no data-dependent branch)."""
     K = nodes.shape[0]
-    flat = feasible.reshape(-1)
+    flat = _per_child(feasible)
     slots = jnp.where(flat, tree.node_count + jnp.cumsum(flat) - 1, tree.capacity)
     targets = jnp.where(active, nodes, tree.capacity)
     actions = jnp.tile(jnp.arange(contact.NUM_CONTACTS, dtype=jnp.int32), K)
-    flat_kids = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]),
-                             (kids.states, kids.sequences))
+    states, sequences = jax.tree.map(_per_child, (kids.states, kids.sequences))
     return dataclasses.replace(
         tree,
         parent=update(tree.parent, jnp.repeat(nodes, contact.NUM_CONTACTS), slots),
         action=update(tree.action, actions, slots),
         depth=update(tree.depth, jnp.repeat(kids.depth + 1, contact.NUM_CONTACTS), slots),
-        sequence=update(tree.sequence, flat_kids[1], slots),
-        state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state,
-                           flat_kids[0]),
+        sequence=update(tree.sequence, sequences, slots),
+        state=jax.tree.map(lambda field, new: update(field, new, slots), tree.state, states),
         visits=update(tree.visits, jnp.ones_like(slots), slots),
         cost_sum=update(tree.cost_sum, scores.cost, slots),
         rollout_cost=update(tree.rollout_cost, scores.rollout_cost, slots),
