@@ -237,22 +237,27 @@ def select(tree: Tree, exploration: float) -> jax.Array:
     node it cannot descend from: no data-dependent loop condition (which on a GPU would cost a
     device-to-host copy per step), and no chain of small per-step kernels."""
     means = tree.mean_cost()
-    kids = tree.children
-    safe = jnp.maximum(kids, 0)
-    usable = (kids >= 0) & ~tree.dead_end[safe]
+    safe, usable = _children(tree)
     scale = jnp.where(jnp.isfinite(means), jnp.maximum(jnp.abs(means), 1e-9), 1.0)  # no NaN
     normalised = means[safe] / scale[:, None]                 # in the rows of unvisited nodes
     bonus = exploration * jnp.sqrt(jnp.log(jnp.maximum(tree.visits, 1))[:, None] /
                                    jnp.maximum(tree.visits[safe], 1))
-    lcb = jnp.where(usable, normalised - bonus, jnp.inf)
-    best = jnp.take_along_axis(safe, jnp.argmin(lcb, axis=1)[:, None], axis=1)[:, 0]
     descend = tree.expanded & ~tree.dead_end & (tree.depth < tree.depth_limit)
-    return _descend(tree, jnp.where(descend, best, jnp.arange(tree.capacity)))
+    return _descend(tree, safe, jnp.where(usable, normalised - bonus, jnp.inf), descend)
 
 
-def _descend(tree: Tree, next_node: jax.Array) -> jax.Array:
-    """The node reached from the root by following ``next_node`` [C] (each node's successor;
-    itself where the descent stops) for ``depth_limit`` steps."""
+def _children(tree: Tree) -> tuple[jax.Array, jax.Array]:
+    """(safe [C, 16] child indices, 0 where absent; usable [C, 16]: present, not a dead end)."""
+    safe = jnp.maximum(tree.children, 0)
+    return safe, (tree.children >= 0) & ~tree.dead_end[safe]
+
+
+def _descend(tree: Tree, safe: jax.Array, score: jax.Array, descend: jax.Array) -> jax.Array:
+    """The node reached from the root by moving ``depth_limit`` times to the child (of ``safe``,
+    see :func:`_children`) of lowest ``score`` [C, 16] from every node where ``descend`` [C]
+    holds, staying put elsewhere."""
+    best = jnp.take_along_axis(safe, jnp.argmin(score, axis=1)[:, None], axis=1)[:, 0]
+    next_node = jnp.where(descend, best, jnp.arange(tree.capacity))
     node = jnp.asarray(Tree.ROOT_INDEX, jnp.int32)
     for _ in range(tree.depth_limit):
         node = next_node[node]
@@ -382,13 +387,9 @@ def best_sequence(tree: Tree) -> tuple[jax.Array, jax.Array]:
     """(sequence [H] contact indices, node): greedy path of lowest mean cost, completed by the
     cheapest rollout of its deepest node."""
     means = tree.mean_cost()
-    kids = tree.children
-    safe = jnp.maximum(kids, 0)
-    usable = (kids >= 0) & ~tree.dead_end[safe]
-    child = jnp.take_along_axis(
-        safe, jnp.argmin(jnp.where(usable, means[safe], jnp.inf), axis=1)[:, None], axis=1)[:, 0]
+    safe, usable = _children(tree)
     descend = tree.expanded & jnp.any(usable, axis=1) & (tree.depth < tree.depth_limit)
-    node = _descend(tree, jnp.where(descend, child, jnp.arange(tree.capacity)))
+    node = _descend(tree, safe, jnp.where(usable, means[safe], jnp.inf), descend)
     return tree.completion[node], node
 
 
