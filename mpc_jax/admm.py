@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpc_jax import admm_kernel
+
 # Numerical constants of OSQP (osqp/include/constants.h).
 RHO_MIN = 1e-6
 RHO_MAX = 1e6
@@ -53,6 +55,7 @@ MIN_TAIL = 8              # a tail of fewer problems is not split off again (lau
 # Values of Settings.matmul_precision: JAX's precision levels and its dot-algorithm presets.
 MATMUL_PRECISIONS = ("default", "high", "highest",
                      *(p.name for p in jax.lax.DotAlgorithmPreset if p.name != "DEFAULT"))
+ITERATION_KERNELS = ("auto", "xla", "pallas")
 
 
 class Status:
@@ -101,6 +104,11 @@ class Settings:
         name of a ``jax.lax.DotAlgorithmPreset`` that the device supports, e.g. on a GPU
         'BF16_BF16_F32_X3' (three bfloat16 tensor-core passes, about 1e-5), 'BF16_BF16_F32_X6'
         or 'TF32_TF32_F32_X3' (about float32's accuracy, on tensor cores).
+      iteration_kernel: how the iterations between two checks run: 'xla' (one XLA operation
+        after another), 'pallas' (one kernel, :mod:`mpc_jax.admm_kernel`: shared mode, a
+        ``BlockDiagonal`` A of a power-of-two number ≥ 16 of blocks, float32; on a device
+        other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
+        a GPU where the solve allows it, else 'xla').
     """
 
     eps_abs: float = 1e-3
@@ -119,6 +127,7 @@ class Settings:
     tail_fraction: float = 0.125
     unroll: bool = False
     matmul_precision: str = "highest"
+    iteration_kernel: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.alpha < 2.0:
@@ -141,6 +150,9 @@ class Settings:
             raise ValueError("matmul_precision must be 'default', 'high', 'highest' or a "
                              "jax.lax.DotAlgorithmPreset name (e.g. 'BF16_BF16_F32_X3'), got "
                              f"{self.matmul_precision!r}")
+        if self.iteration_kernel not in ITERATION_KERNELS:
+            raise ValueError(f"iteration_kernel must be one of {', '.join(ITERATION_KERNELS)}, "
+                             f"got {self.iteration_kernel!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -225,7 +237,7 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
           adaptive_rho_interval: int = 25, adaptive_rho_tolerance: float = 5.0,
           check_termination: int = 5, scaling: int = 10, tail_fraction: float = 0.125,
           unroll: bool = False, matmul_precision: str = "highest",
-          warm_start: tuple | None = None) -> Solution:
+          iteration_kernel: str = "auto", warm_start: tuple | None = None) -> Solution:
     """Solves min 1/2 xᵀPx + qᵀx s.t. l ≤ Ax ≤ u for a batch of QPs (see the module docstring).
 
     Args:
@@ -253,7 +265,7 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
                         adaptive_rho_tolerance=adaptive_rho_tolerance,
                         check_termination=check_termination, scaling=scaling,
                         tail_fraction=tail_fraction, unroll=unroll,
-                        matmul_precision=matmul_precision)
+                        matmul_precision=matmul_precision, iteration_kernel=iteration_kernel)
     P, q, A, l, u, x0, y0, batch_shape = _canonicalise(P, q, A, l, u, warm_start)
     solution = _solve(P, q, A, l, u, x0, y0, settings=settings)
     return jax.tree.map(lambda a: a.reshape(batch_shape + a.shape[1:]), solution)
@@ -646,11 +658,24 @@ def _masked(mask, new, old):
     return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
 
 
+def _use_kernel(settings: Settings, data: _Data, kkt_inv: jax.Array) -> bool:
+    """Whether the iterations run as one kernel (``Settings.iteration_kernel``)."""
+    if settings.iteration_kernel == "xla":
+        return False
+    reason = ("A is dense" if not isinstance(data.A, BlockDiagonal)
+              else admm_kernel.supported(kkt_inv, data.A.blocks))
+    if settings.iteration_kernel == "pallas" and reason:
+        raise ValueError(f"iteration_kernel='pallas' cannot run this solve: {reason}")
+    return reason is None and (settings.iteration_kernel == "pallas"
+                               or jax.default_backend() == "gpu")
+
+
 def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
          until_running: int) -> _Loop:
     """ADMM chunks until every problem has stopped, max_iter is reached, or at most
     ``until_running`` problems still run."""
     data, bounds, row_type = problem
+    kernel = _use_kernel(settings, data, loop.kkt_inv)
 
     def kkt_inverse(rho):
         return _kkt_inverse(data, _rho_vector(rho, row_type), settings.sigma)
@@ -661,6 +686,16 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
 
     def run_chunk(loop, rho_vec, active_steps):
         """check_termination iterations, of which the first ``active_steps`` take effect."""
+        if kernel:
+            steps = settings.check_termination
+            before, after = admm_kernel.iterate(
+                loop.kkt_inv, data.A.blocks, rho_vec, bounds.q, bounds.l, bounds.u, loop.it.x,
+                loop.it.v, steps if active_steps is None else active_steps, steps=steps,
+                alpha=settings.alpha, sigma=settings.sigma,
+                matmul_precision=settings.matmul_precision,
+                interpret=jax.default_backend() != "gpu")
+            return _Iterate(*before), _Iterate(*after)
+
         def one(i, it):
             new = _admm_step(data, loop.kkt_inv, rho_vec, bounds, it, settings)
             return new if active_steps is None else _masked(i < active_steps, new, it)
