@@ -31,6 +31,7 @@ from jax.experimental.pallas import triton as pallas_triton
 MIN_BLOCKS = 16           # Triton's smallest matrix-product dimension
 BLOCK = 32                # problems (columns) per program
 WARPS = 4
+PRELOAD = False           # q, l, u read at every iteration
 
 
 def supported(kkt_inv: jax.Array, blocks: jax.Array) -> str | None:
@@ -66,10 +67,11 @@ def _index(i: int) -> jax.Array:
 
 def _kernel(active_ref, kkt_ref, a_ref, rho_ref, q_ref, l_ref, u_ref, x_ref, v_ref,
             x_before_ref, v_before_ref, x_after_ref, v_after_ref, *, batch: int, steps: int,
-            alpha: float, sigma: float, dot_precision):
+            alpha: float, sigma: float, dot_precision, preload: bool):
     """One program: ``steps`` iterations of its ``block`` problems (columns; those past
     ``batch`` are neither read nor written), of which the first ``active_ref[0]`` take
-    effect. Column refs are [K, width, block] views of the [K·width, B] vectors."""
+    effect. Column refs are [K, width, block] views of the [K·width, B] vectors; q, l and u
+    are read once (``preload``) or at every iteration (from the cache: fewer registers)."""
     r, c = a_ref.shape[0], a_ref.shape[1]
     block = x_ref.shape[-1]
     inside = (pl.program_id(0) * block + jnp.arange(block) < batch)[None, :]
@@ -84,13 +86,20 @@ def _kernel(active_ref, kkt_ref, a_ref, rho_ref, q_ref, l_ref, u_ref, x_ref, v_r
     def a(i, j):                                   # [K, 1] entries (i, j) of the blocks
         return a_ref[i, j, :][:, None]
 
+    def bounds():
+        return ([load(q_ref, j) for j in range(c)], [load(l_ref, i) for i in range(r)],
+                [load(u_ref, i) for i in range(r)])
+
+    kept = bounds() if preload else None
+
     def step(t, state):
         x, v = state
-        z = [jnp.minimum(jnp.maximum(v[i], load(l_ref, i)), load(u_ref, i)) for i in range(r)]
+        q, l, u = kept or bounds()
+        z = [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
         w = [rho_ref[i, :][:, None] * (2.0 * z[i] - v[i]) for i in range(r)]
         rhs = []
         for j in range(c):
-            total = sigma * x[j] - load(q_ref, j)
+            total = sigma * x[j] - q[j]
             for i in range(r):
                 total = total + a(i, j) * w[i]
             rhs.append(total)
@@ -123,11 +132,12 @@ def _kernel(active_ref, kkt_ref, a_ref, rho_ref, q_ref, l_ref, u_ref, x_ref, v_r
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "alpha", "sigma", "matmul_precision",
-                                             "interpret", "block", "warps"))
+                                             "interpret", "block", "warps", "preload"))
 def iterate(kkt_inv: jax.Array, blocks: jax.Array, rho_vec: jax.Array, q: jax.Array,
             l: jax.Array, u: jax.Array, x: jax.Array, v: jax.Array, active: jax.Array, *,
             steps: int, alpha: float, sigma: float, matmul_precision: str = "highest",
-            interpret: bool = False, block: int = BLOCK, warps: int = WARPS):
+            interpret: bool = False, block: int = BLOCK, warps: int = WARPS,
+            preload: bool = PRELOAD):
     """``steps`` ADMM iterations (``admm._admm_step``) of a shared-mode batch in one kernel.
 
     Args:
@@ -138,8 +148,8 @@ def iterate(kkt_inv: jax.Array, blocks: jax.Array, rho_vec: jax.Array, q: jax.Ar
       active: [] int32, the iterations that take effect (the rest leave the iterate as is).
       steps: iterations (at least 1); alpha, sigma: ``admm.Settings``.
       matmul_precision: see :func:`precision`. interpret: run the kernel in Pallas's
-        interpreter (any device; for tests). block, warps: problems per program and warps
-        per program (a GPU tuning choice).
+        interpreter (any device; for tests). block, warps, preload: problems per program,
+        warps per program and whether q, l, u stay in registers (GPU tuning choices).
 
     Returns:
       (x, v) after ``steps`` − 1 iterations and (x, v) after ``steps``, each [n | m, B].
@@ -160,7 +170,7 @@ def iterate(kkt_inv: jax.Array, blocks: jax.Array, rho_vec: jax.Array, q: jax.Ar
 
     out_shape = [jax.ShapeDtypeStruct((k, width, batch), x.dtype) for width in (c, r, c, r)]
     kernel = functools.partial(_kernel, batch=batch, steps=steps, alpha=alpha, sigma=sigma,
-                               dot_precision=precision(matmul_precision))
+                               dot_precision=precision(matmul_precision), preload=preload)
     x_before, v_before, x_after, v_after = pl.pallas_call(
         kernel, out_shape=out_shape, grid=(pl.cdiv(batch, block),),
         in_specs=[whole((1,)), whole(kkt.shape), whole(a_planes.shape), whole(rho_planes.shape),
