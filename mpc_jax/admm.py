@@ -489,6 +489,7 @@ class _Bounds(NamedTuple):
     l: jax.Array        # [m, B] scaled
     u: jax.Array        # [m, B] scaled
     q_norm: jax.Array   # [B] ‖D⁻¹q̄‖∞ (= c‖q‖∞), for the dual tolerance
+    scaled_q_norm: jax.Array  # [B] ‖q̄‖∞, for the ρ update
 
 
 def _rho_vector(rho, row_type):
@@ -529,82 +530,126 @@ def _admm_step(data, kkt_inv, rho_vec, bounds, it, settings):
     return _Iterate(a * x_tilde + (1.0 - a) * it.x, it.v + a * (z_tilde - z))
 
 
+class _Norms(NamedTuple):
+    """[B] what a check needs of the chunk's last iterate (x, z, y) and of its last step (δx,
+    δy), as infinity norms and two sums of scaled vectors (``/E``, ``/D``: of the unscaled
+    ones). Computed by :func:`_norms` (XLA) or, in one pass with the iterations, by
+    :mod:`mpc_jax.admm_kernel`; :func:`_check` turns them into the check's tests."""
+    primal: jax.Array        # ‖(Ax − z)/E‖∞, the unscaled primal residual
+    dual: jax.Array          # ‖(Px + q + Aᵀy)/D‖∞, c × the unscaled dual residual
+    ax: jax.Array            # ‖Ax/E‖∞
+    z: jax.Array             # ‖z/E‖∞
+    px: jax.Array            # ‖Px/D‖∞
+    aty: jax.Array           # ‖Aᵀy/D‖∞
+    scaled_primal: jax.Array  # ‖Ax − z‖∞ (the ρ update's ratio, in the scaled space)
+    scaled_ax: jax.Array     # ‖Ax‖∞
+    scaled_z: jax.Array      # ‖z‖∞
+    scaled_dual: jax.Array   # ‖Px + q + Aᵀy‖∞
+    scaled_px: jax.Array     # ‖Px‖∞
+    scaled_aty: jax.Array    # ‖Aᵀy‖∞
+    dy: jax.Array            # ‖E δy‖∞ of δy projected on the polar of the bounds' recession cone
+    support: jax.Array       # uᵀ(δy)₊ + lᵀ(δy)₋ of that δy
+    aty_dy: jax.Array        # ‖Aᵀδy/D‖∞ (inf where no problem of the batch needs it)
+    dx: jax.Array            # ‖D δx‖∞
+    q_dx: jax.Array          # qᵀδx
+    in_cone: jax.Array       # 1 where Aδx/E lies in the recession cone of [l, u], else 0
+    p_dx: jax.Array          # ‖Pδx/D‖∞ (inf where no problem of the batch needs it)
+
+
 class _Check(NamedTuple):
-    prim_res: jax.Array     # [B] unscaled ‖Ax − z‖∞
-    dual_res: jax.Array     # [B] unscaled ‖Px + q + Aᵀy‖∞
-    converged: jax.Array    # [B] bool
-    Ax: jax.Array           # [m, B] scaled products, reused by the ρ update
-    z: jax.Array
-    Px: jax.Array           # [n, B]
-    Aty: jax.Array
+    prim_res: jax.Array             # [B] unscaled ‖Ax − z‖∞
+    dual_res: jax.Array             # [B] unscaled ‖Px + q + Aᵀy‖∞
+    converged: jax.Array            # [B] bool
+    ratio: jax.Array                # [B] normalised scaled primal over dual residual
+    primal_infeasible: jax.Array    # [B] bool
+    dual_infeasible: jax.Array      # [B] bool
 
 
 def _inf(x):
     return jnp.max(jnp.abs(x), axis=0, initial=0.0)
 
 
-def _infeasibility(data, bounds, delta_x, delta_y, settings):
-    """OSQP's certificates of primal and dual infeasibility from the last iteration's steps.
+def _recession(bounds):
+    """[m, B] masks of the rows whose upper and lower bound is infinite."""
+    return bounds.u >= INFINITY, bounds.l <= -INFINITY
 
-    The expensive products (Aᵀδy; Pδx, a matrix product in shared mode) are only computed
-    when some problem passes the cheaper tests first.
-    """
+
+def _polar_dy(delta_y, bounds):
+    """δy projected on the polar of the recession cone of [l, u] (OSQP's primal test)."""
+    upper_inf, lower_inf = _recession(bounds)
+    return jnp.where(upper_inf & lower_inf, 0.0,
+                     jnp.where(upper_inf, jnp.minimum(delta_y, 0.0),
+                               jnp.where(lower_inf, jnp.maximum(delta_y, 0.0), delta_y)))
+
+
+def _primal_candidate(norms, settings):
+    """Problems that pass the cheap tests of OSQP's primal infeasibility certificate."""
+    return (norms.dy > DIVISION_TOL) & (norms.support < -settings.eps_prim_inf * norms.dy)
+
+
+def _dual_candidate(norms, c, settings):
+    """Problems that pass the cheap tests of OSQP's dual infeasibility certificate."""
+    tol = settings.eps_dual_inf * norms.dx
+    return (norms.dx > DIVISION_TOL) & (norms.q_dx < -c * tol) & (norms.in_cone > 0)
+
+
+def _unless_needed(needed, norm, like):
+    """``norm()`` if some problem is ``needed``, else inf like ``like`` (the product is
+    skipped)."""
+    return jax.lax.cond(jnp.any(needed), norm, lambda: jnp.full_like(like, jnp.inf))
+
+
+def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
+    """The :class:`_Norms` of a chunk ending with the iterates ``before`` → ``after``."""
     D, E, c = data.scaling
-    # Primal infeasibility: δy projected on the polar of the recession cone of [l, u], with
-    # uᵀ(δy)₊ + lᵀ(δy)₋ < −ε‖δy‖ and ‖Aᵀδy‖ < ε‖δy‖.
-    upper_inf = bounds.u >= INFINITY
-    lower_inf = bounds.l <= -INFINITY
-    dy = jnp.where(upper_inf & lower_inf, 0.0,
-                   jnp.where(upper_inf, jnp.minimum(delta_y, 0.0),
-                             jnp.where(lower_inf, jnp.maximum(delta_y, 0.0), delta_y)))
+    z, y = _slack_dual(after.v, rho_vec, bounds)
+    Px = _matmul(data.P, after.x)
+    Ax = _a_matvec(data.A, after.x)
+    Aty = _a_rmatvec(data.A, y)
+    dual = Px + bounds.q + Aty
+    # OSQP's infeasibility certificates, from the last iteration's steps.
+    delta_x = after.x - before.x
+    dy = _polar_dy(y - _slack_dual(before.v, rho_vec, bounds)[1], bounds)
+    upper_inf, lower_inf = _recession(bounds)
     dy_norm = _inf(E * dy)
     support = jnp.sum(jnp.where(upper_inf, 0.0, bounds.u) * jnp.maximum(dy, 0.0)
                       + jnp.where(lower_inf, 0.0, bounds.l) * jnp.minimum(dy, 0.0), axis=0)
-    primal_candidate = (dy_norm > DIVISION_TOL) & (support < -settings.eps_prim_inf * dy_norm)
-    primal = _confirmed(primal_candidate, lambda: _inf(_a_rmatvec(data.A, dy) / D)
-                        < settings.eps_prim_inf * dy_norm)
-
-    # Dual infeasibility: a direction δx with qᵀδx < −ε‖δx‖, ‖Pδx‖ < ε‖δx‖ and Aδx in the
-    # recession cone of [l, u].
     dx_norm = _inf(D * delta_x)
     tol = settings.eps_dual_inf * dx_norm
-    dual_candidate = (dx_norm > DIVISION_TOL) & (jnp.sum(bounds.q * delta_x, axis=0) < -c * tol)
-
     Adx = _a_matvec(data.A, delta_x) / E
     in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)), axis=0)
-    dual_candidate = dual_candidate & in_cone
-    dual = _confirmed(dual_candidate, lambda: _inf(_matmul(data.P, delta_x) / D) < c * tol)
-    return primal, dual
+    norms = _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
+                   _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
+                   _inf(Aty), dy_norm, support, jnp.zeros_like(dy_norm), dx_norm,
+                   jnp.sum(bounds.q * delta_x, axis=0), in_cone.astype(dy_norm.dtype),
+                   jnp.zeros_like(dy_norm))
+    # The products of the certificates' last tests (Aᵀδy; Pδx, a matrix product in shared
+    # mode) only where some problem passed the cheap ones.
+    return norms._replace(
+        aty_dy=_unless_needed(_primal_candidate(norms, settings),
+                              lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm),
+        p_dx=_unless_needed(_dual_candidate(norms, c, settings),
+                            lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm))
 
 
-def _confirmed(candidate, test):
-    """``candidate & test()``, with ``test`` (an expensive product) run only if some problem
-    is a candidate."""
-    return jax.lax.cond(jnp.any(candidate), lambda: candidate & test(), lambda: candidate)
-
-
-def _check(data, rho_vec, bounds, it, settings):
-    """OSQP's unscaled residuals and termination test of a scaled iterate."""
-    D, E, c = data.scaling
-    z, y = _slack_dual(it.v, rho_vec, bounds)
-    Px = _matmul(data.P, it.x)
-    Ax = _a_matvec(data.A, it.x)
-    Aty = _a_rmatvec(data.A, y)
-    prim_res = _inf((Ax - z) / E)
-    dual_res = _inf((Px + bounds.q + Aty) / D) / c
-    eps_prim = settings.eps_abs + settings.eps_rel * jnp.maximum(_inf(Ax / E), _inf(z / E))
+def _check(norms: _Norms, bounds, c, settings) -> _Check:
+    """OSQP's termination test on the unscaled residuals, the ratio of the ρ update, and the
+    infeasibility certificates, from a chunk's :class:`_Norms`."""
+    prim_res = norms.primal
+    dual_res = norms.dual / c
+    eps_prim = settings.eps_abs + settings.eps_rel * jnp.maximum(norms.ax, norms.z)
     eps_dual = settings.eps_abs + settings.eps_rel / c * jnp.maximum(
-        jnp.maximum(_inf(Px / D), _inf(Aty / D)), bounds.q_norm)
+        jnp.maximum(norms.px, norms.aty), bounds.q_norm)
     converged = (prim_res <= eps_prim) & (dual_res <= eps_dual)
-    return _Check(prim_res, dual_res, converged, Ax, z, Px, Aty)
-
-
-def _rho_ratio(check, bounds):
-    """[B] OSQP's ratio of normalised scaled primal and dual residuals (ρ ← ρ·√ratio)."""
-    prim = _inf(check.Ax - check.z) / (jnp.maximum(_inf(check.Ax), _inf(check.z)) + DIVISION_TOL)
-    dual = _inf(check.Px + bounds.q + check.Aty) / (jnp.maximum(
-        jnp.maximum(_inf(check.Px), _inf(check.Aty)), _inf(bounds.q)) + DIVISION_TOL)
-    return prim / (dual + DIVISION_TOL)
+    prim = norms.scaled_primal / (jnp.maximum(norms.scaled_ax, norms.scaled_z) + DIVISION_TOL)
+    dual = norms.scaled_dual / (jnp.maximum(jnp.maximum(norms.scaled_px, norms.scaled_aty),
+                                            bounds.scaled_q_norm) + DIVISION_TOL)
+    primal_infeasible = (_primal_candidate(norms, settings)
+                         & (norms.aty_dy < settings.eps_prim_inf * norms.dy))
+    dual_infeasible = (_dual_candidate(norms, c, settings)
+                       & (norms.p_dx < c * settings.eps_dual_inf * norms.dx))
+    return _Check(prim_res, dual_res, converged, prim / (dual + DIVISION_TOL), primal_infeasible,
+                  dual_infeasible)
 
 
 def _objective(data, bounds, x):
@@ -685,26 +730,29 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
         return jnp.where(change[:, None, None], inverse, loop.kkt_inv), change & ~factorised
 
     def run_chunk(loop, rho_vec, active_steps):
-        """check_termination iterations, of which the first ``active_steps`` take effect."""
+        """check_termination iterations of the running problems, of which the first
+        ``active_steps`` take effect: the new iterate and the check's :class:`_Norms`."""
+        running = loop.status < 0
+        steps = settings.check_termination
         if kernel:
-            steps = settings.check_termination
-            before, after = admm_kernel.iterate(
-                loop.kkt_inv, data.A.blocks, rho_vec, bounds.q, bounds.l, bounds.u, loop.it.x,
-                loop.it.v, steps if active_steps is None else active_steps, steps=steps,
+            it, norms = admm_kernel.chunk(
+                loop.kkt_inv, data, rho_vec, bounds, loop.it, running,
+                steps if active_steps is None else active_steps, steps=steps,
                 alpha=settings.alpha, sigma=settings.sigma,
-                matmul_precision=settings.matmul_precision,
+                eps_dual_inf=settings.eps_dual_inf, matmul_precision=settings.matmul_precision,
                 interpret=jax.default_backend() != "gpu")
-            return _Iterate(*before), _Iterate(*after)
+            return _Iterate(*it), _Norms(*norms)
 
         def one(i, it):
             new = _admm_step(data, loop.kkt_inv, rho_vec, bounds, it, settings)
             return new if active_steps is None else _masked(i < active_steps, new, it)
-        before = jax.lax.fori_loop(0, settings.check_termination - 1, one, loop.it,
-                                   unroll=settings.unroll)
-        return before, one(settings.check_termination - 1, before)
+        before = jax.lax.fori_loop(0, steps - 1, one, loop.it, unroll=settings.unroll)
+        after = one(steps - 1, before)
+        return (_masked(running, after, loop.it),
+                _norms(data, rho_vec, bounds, before, after, settings))
 
     def adapt_rho(loop, it, chk, status, rho_vec):
-        ratio = _rho_ratio(chk, bounds)
+        ratio = chk.ratio
         still = status < 0
         if shared:
             # The batch's ρ follows the geometric mean of its running problems' ratios.
@@ -731,24 +779,19 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
         rho_vec = _rho_vector(loop.rho, row_type)
         remaining = settings.max_iter - loop.count
         if settings.max_iter % settings.check_termination == 0:   # every chunk is whole
-            before, after = run_chunk(loop, rho_vec, None)
+            it, norms = run_chunk(loop, rho_vec, None)
         else:
-            before, after = jax.lax.cond(remaining >= settings.check_termination,
-                                         lambda: run_chunk(loop, rho_vec, None),
-                                         lambda: run_chunk(loop, rho_vec, remaining))
+            it, norms = jax.lax.cond(remaining >= settings.check_termination,
+                                     lambda: run_chunk(loop, rho_vec, None),
+                                     lambda: run_chunk(loop, rho_vec, remaining))
         running = loop.status < 0
-        it = _masked(running, after, loop.it)
         ran = jnp.minimum(settings.check_termination, remaining)
         count = loop.count + ran
         iterations = jnp.where(running, loop.iterations + ran, loop.iterations)
-        delta_y = _slack_dual(after.v, rho_vec, bounds)[1] - _slack_dual(before.v, rho_vec,
-                                                                          bounds)[1]
-        chk = _check(data, rho_vec, bounds, it, settings)
-        primal_infeasible, dual_infeasible = _infeasibility(data, bounds, after.x - before.x,
-                                                            delta_y, settings)
+        chk = _check(norms, bounds, data.scaling.c, settings)
         status = jnp.where(chk.converged, Status.SOLVED,
-                           jnp.where(primal_infeasible, Status.PRIMAL_INFEASIBLE,
-                                     jnp.where(dual_infeasible, Status.DUAL_INFEASIBLE, -1)))
+                           jnp.where(chk.primal_infeasible, Status.PRIMAL_INFEASIBLE,
+                                     jnp.where(chk.dual_infeasible, Status.DUAL_INFEASIBLE, -1)))
         status = jnp.where(running, status, loop.status).astype(jnp.int32)
         prim_res, dual_res = _masked(running, (chk.prim_res, chk.dual_res),
                                      (loop.prim_res, loop.dual_res))
@@ -836,8 +879,9 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     data = _Data(Ps, As, scaling)
     D, E, c = scaling
     free = (l <= -INFINITY) & (u >= INFINITY)
-    bounds = _Bounds(c * D * q, jnp.where(l <= -INFINITY, -INFINITY, E * l),
-                     jnp.where(u >= INFINITY, INFINITY, E * u), c * _inf(q))
+    scaled_q = c * D * q
+    bounds = _Bounds(scaled_q, jnp.where(l <= -INFINITY, -INFINITY, E * l),
+                     jnp.where(u >= INFINITY, INFINITY, E * u), c * _inf(q), _inf(scaled_q))
     equality = (bounds.u - bounds.l) < RHO_TOL
     if shared:
         # One ρ vector for the batch: a row is special only if it is so in every problem.

@@ -1,12 +1,15 @@
-"""The ADMM iterations between two termination checks as one GPU kernel (Pallas on Triton).
+"""The ADMM iterations between two termination checks, and the check's norms, as one GPU
+kernel (Pallas on Triton).
 
 Run by XLA, one iteration of :mod:`mpc_jax.admm` is a chain of kernels (the clip, the Aᵀ
 product, the KKT product, the A product, the updates), each of which reads its operands from
-and writes its result to the device memory; at the planner's batch sizes the chain is
-launch-bound, at large batches memory-bound. Here the ``check_termination`` iterations of a
-shared-mode solve with a block-diagonal A run in one kernel: each program takes ``block``
-problems (columns), keeps their iterate (x, v) on the chip for all the iterations and writes it
-once, before the last iteration and after it (the checks need both).
+and writes its result to the device memory, and the check after them is as many again; at the
+planner's batch sizes the chain is launch-bound, at large batches memory-bound. Here the
+``check_termination`` iterations of a shared-mode solve with a block-diagonal A run in one
+kernel: each program takes ``block`` problems (columns), reads their bounds and iterate once,
+keeps the iterate on the chip for all the iterations, writes it once and with it the 19 norms
+of ``admm._Norms`` that the check needs (the residuals, the ρ update's ratio and the
+infeasibility certificates' tests).
 
 Layout. With A = blockdiag(Ā_0, …, Ā_{K-1}) of blocks [r, c], variable j·… of block k is
 x[k·c + j] and row i of block k is v[k·r + i]. The kernel works on the planes x_j = x[j::c]
@@ -15,8 +18,10 @@ scaled by the [K] entries Ā[:, i, j], and the KKT product is c² matrix product
 blocks of the inverse with [K, block] planes. K must be a power of two of at least 16
 (Triton's block shapes; the paper's horizon gives K = 4 feet × 16 steps = 64).
 
-The arithmetic is that of ``admm._admm_step`` term by term; only the summation order of the
-KKT product differs, so the iterates agree to float32 rounding, not bit for bit.
+The arithmetic is that of ``admm._admm_step`` and ``admm._norms`` term by term; only the
+summation order of the matrix products and sums differs, so the results agree to float32
+rounding, not bit for bit. The two products that ``admm._norms`` skips unless some problem
+needs them (Aᵀδy, Pδx) are always computed here.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ MIN_BLOCKS = 16           # Triton's smallest matrix-product dimension
 BLOCK = 32                # problems (columns) per program
 WARPS = 4
 PRELOAD = False           # q, l, u read at every iteration
+INFINITY = 1e20           # admm.INFINITY: bounds at or beyond it are infinite
+NORMS = 19                # the fields of admm._Norms, in order
 
 
 def supported(kkt_inv: jax.Array, blocks: jax.Array) -> str | None:
@@ -65,16 +72,18 @@ def _index(i: int) -> jax.Array:
     return jnp.asarray(i, jnp.int32)
 
 
-def _kernel(active_ref, kkt_ref, a_ref, rho_ref, q_ref, l_ref, u_ref, x_ref, v_ref,
-            x_before_ref, v_before_ref, x_after_ref, v_after_ref, *, batch: int, steps: int,
-            alpha: float, sigma: float, dot_precision, preload: bool):
+def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_ref, q_ref, l_ref,
+            u_ref, x_ref, v_ref, x_out_ref, v_out_ref, norms_ref, *, batch: int, steps: int,
+            alpha: float, sigma: float, eps_dual_inf: float, dot_precision, preload: bool):
     """One program: ``steps`` iterations of its ``block`` problems (columns; those past
-    ``batch`` are neither read nor written), of which the first ``active_ref[0]`` take
-    effect. Column refs are [K, width, block] views of the [K·width, B] vectors; q, l and u
-    are read once (``preload``) or at every iteration (from the cache: fewer registers)."""
+    ``batch`` are neither read nor written), of which the first ``active_ref[0]`` take effect
+    and only for the running ones, then the check's norms. Column refs are [K, width, block]
+    views of the [K·width, B] vectors; q, l and u are read once (``preload``) or at every
+    iteration (from the cache: fewer registers)."""
     r, c = a_ref.shape[0], a_ref.shape[1]
     block = x_ref.shape[-1]
-    inside = (pl.program_id(0) * block + jnp.arange(block) < batch)[None, :]
+    columns = pl.program_id(0) * block + jnp.arange(block) < batch
+    inside = columns[None, :]
 
     def load(ref, plane):                          # [K, block] plane of a column ref
         return pallas_triton.load(ref.at[:, _index(plane), :], mask=inside, other=0.0)
@@ -86,81 +95,136 @@ def _kernel(active_ref, kkt_ref, a_ref, rho_ref, q_ref, l_ref, u_ref, x_ref, v_r
     def a(i, j):                                   # [K, 1] entries (i, j) of the blocks
         return a_ref[i, j, :][:, None]
 
+    def times_a(x):                                # A x: r planes of c
+        return [sum((a(i, j) * x[j] for j in range(1, c)), a(i, 0) * x[0]) for i in range(r)]
+
+    def times_a_transposed(y):                     # Aᵀ y: c planes of r
+        return [sum((a(i, j) * y[i] for i in range(1, r)), a(0, j) * y[0]) for j in range(c)]
+
+    def times(matrix_ref, x):                      # [c, c] blocks of [K, K] times c planes
+        return [sum((jnp.dot(matrix_ref[j, jj], x[jj], precision=dot_precision,
+                             preferred_element_type=jnp.float32) for jj in range(1, c)),
+                    jnp.dot(matrix_ref[j, 0], x[0], precision=dot_precision,
+                            preferred_element_type=jnp.float32)) for j in range(c)]
+
     def bounds():
         return ([load(q_ref, j) for j in range(c)], [load(l_ref, i) for i in range(r)],
                 [load(u_ref, i) for i in range(r)])
 
     kept = bounds() if preload else None
 
-    def step(t, state):
+    def slack_dual(v, l, u):                       # admm._slack_dual
+        z = [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
+        return z, [rho_ref[i, :][:, None] * (v[i] - z[i]) for i in range(r)]
+
+    def step(t, state):                            # admm._admm_step
         x, v = state
         q, l, u = kept or bounds()
         z = [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
         w = [rho_ref[i, :][:, None] * (2.0 * z[i] - v[i]) for i in range(r)]
-        rhs = []
-        for j in range(c):
-            total = sigma * x[j] - q[j]
-            for i in range(r):
-                total = total + a(i, j) * w[i]
-            rhs.append(total)
-        x_tilde = []
-        for j in range(c):
-            total = None
-            for jj in range(c):
-                part = jnp.dot(kkt_ref[j, jj], rhs[jj], precision=dot_precision,
-                               preferred_element_type=jnp.float32)
-                total = part if total is None else total + part
-            x_tilde.append(total)
+        rhs = [sigma * x[j] - q[j] + aty for j, aty in enumerate(times_a_transposed(w))]
+        x_tilde = times(kkt_ref, rhs)
+        z_tilde = times_a(x_tilde)
         keep = t < active_ref[0]
-        new_x = [jnp.where(keep, alpha * x_tilde[j] + (1.0 - alpha) * x[j], x[j])
-                 for j in range(c)]
-        new_v = []
-        for i in range(r):
-            z_tilde = a(i, 0) * x_tilde[0]
-            for j in range(1, c):
-                z_tilde = z_tilde + a(i, j) * x_tilde[j]
-            new_v.append(jnp.where(keep, v[i] + alpha * (z_tilde - z[i]), v[i]))
-        return new_x, new_v
+        return ([jnp.where(keep, alpha * x_tilde[j] + (1.0 - alpha) * x[j], x[j])
+                 for j in range(c)],
+                [jnp.where(keep, v[i] + alpha * (z_tilde[i] - z[i]), v[i]) for i in range(r)])
 
-    state = ([load(x_ref, j) for j in range(c)], [load(v_ref, i) for i in range(r)])
-    state = jax.lax.fori_loop(0, steps - 1, step, state)
-    store(x_before_ref, state[0])
-    store(v_before_ref, state[1])
-    state = step(steps - 1, state)
-    store(x_after_ref, state[0])
-    store(v_after_ref, state[1])
+    start = ([load(x_ref, j) for j in range(c)], [load(v_ref, i) for i in range(r)])
+    before = jax.lax.fori_loop(0, steps - 1, step, start)
+    after = step(steps - 1, before)
+    running = (pallas_triton.load(running_ref, mask=columns, other=0) != 0)[None, :]
+    for ref, new, old in ((x_out_ref, after[0], start[0]), (v_out_ref, after[1], start[1])):
+        store(ref, [jnp.where(running, new[index], old[index]) for index in range(len(new))])
+
+    # admm._norms of the last iterate and of the last step.
+    q, l, u = bounds()
+    d = [d_ref[j, :][:, None] for j in range(c)]
+    e = [e_ref[i, :][:, None] for i in range(r)]
+    x = after[0]
+    z, y = slack_dual(after[1], l, u)
+    ax, px, aty = times_a(x), times(p_ref, x), times_a_transposed(y)
+    dual = [px[j] + q[j] + aty[j] for j in range(c)]
+
+    def norm(planes, scale=None):                  # [block] ‖·‖∞ of planes (÷ scale)
+        values = [jnp.max(jnp.abs(p if scale is None else p / scale[k]), axis=0)
+                  for k, p in enumerate(planes)]
+        return functools.reduce(jnp.maximum, values)
+
+    def total(planes):                             # [block] sum over planes and rows
+        return functools.reduce(jnp.add, [jnp.sum(p, axis=0) for p in planes])
+
+    residual = [ax[i] - z[i] for i in range(r)]
+    delta_x = [x[j] - before[0][j] for j in range(c)]
+    z_before = slack_dual(before[1], l, u)[0]
+    upper_inf = [u[i] >= INFINITY for i in range(r)]
+    lower_inf = [l[i] <= -INFINITY for i in range(r)]
+    dy = []
+    for i in range(r):                             # admm._polar_dy
+        # ρ((v − z) − (v' − z')): zero where the step is (ρ(v − z) − ρ(v' − z') would leave
+        # the rounding of a fused multiply-add).
+        delta = rho_ref[i, :][:, None] * ((after[1][i] - z[i]) - (before[1][i] - z_before[i]))
+        dy.append(jnp.where(upper_inf[i] & lower_inf[i], 0.0,
+                            jnp.where(upper_inf[i], jnp.minimum(delta, 0.0),
+                                      jnp.where(lower_inf[i], jnp.maximum(delta, 0.0), delta))))
+    support = total([jnp.where(upper_inf[i], 0.0, u[i]) * jnp.maximum(dy[i], 0.0)
+                     + jnp.where(lower_inf[i], 0.0, l[i]) * jnp.minimum(dy[i], 0.0)
+                     for i in range(r)])
+    dx = functools.reduce(jnp.maximum, [jnp.max(jnp.abs(d[j] * delta_x[j]), axis=0)
+                                        for j in range(c)])
+    tol = (eps_dual_inf * dx)[None, :]
+    a_dx = times_a(delta_x)
+    in_cone = functools.reduce(jnp.minimum, [jnp.min(jnp.where(
+        (upper_inf[i] | (a_dx[i] / e[i] <= tol)) & (lower_inf[i] | (a_dx[i] / e[i] >= -tol)),
+        1.0, 0.0), axis=0) for i in range(r)])
+    norms = (norm(residual, e), norm(dual, d), norm(ax, e), norm(z, e), norm(px, d),
+             norm(aty, d), norm(residual), norm(ax), norm(z), norm(dual), norm(px), norm(aty),
+             functools.reduce(jnp.maximum, [jnp.max(jnp.abs(e[i] * dy[i]), axis=0)
+                                            for i in range(r)]),
+             support, norm(times_a_transposed(dy), d), dx,
+             total([q[j] * delta_x[j] for j in range(c)]), in_cone,
+             norm(times(p_ref, delta_x), d))
+    for index, value in enumerate(norms):
+        pallas_triton.store(norms_ref.at[_index(index), :], value, mask=columns)
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "alpha", "sigma", "matmul_precision",
-                                             "interpret", "block", "warps", "preload"))
-def iterate(kkt_inv: jax.Array, blocks: jax.Array, rho_vec: jax.Array, q: jax.Array,
-            l: jax.Array, u: jax.Array, x: jax.Array, v: jax.Array, active: jax.Array, *,
-            steps: int, alpha: float, sigma: float, matmul_precision: str = "highest",
-            interpret: bool = False, block: int = BLOCK, warps: int = WARPS,
-            preload: bool = PRELOAD):
-    """``steps`` ADMM iterations (``admm._admm_step``) of a shared-mode batch in one kernel.
+@functools.partial(jax.jit, static_argnames=("steps", "alpha", "sigma", "eps_dual_inf",
+                                             "matmul_precision", "interpret", "block", "warps",
+                                             "preload"))
+def chunk(kkt_inv: jax.Array, data, rho_vec: jax.Array, bounds, it, running: jax.Array,
+          active: jax.Array, *, steps: int, alpha: float, sigma: float, eps_dual_inf: float,
+          matmul_precision: str = "highest", interpret: bool = False, block: int = BLOCK,
+          warps: int = WARPS, preload: bool = PRELOAD):
+    """``steps`` ADMM iterations (``admm._admm_step``) of a shared-mode batch and the norms
+    of the check after them (``admm._norms``), in one kernel.
 
     Args:
       kkt_inv: [1, n, n] the shared inverse of P̄ + σI + Āᵀdiag(ρ)Ā (n = K·c).
-      blocks: [K, r, c, 1] the scaled diagonal blocks of Ā (m = K·r).
+      data: ``admm._Data``: P̄ [1, n, n], Ā a ``BlockDiagonal`` of blocks [K, r, c, 1]
+        (m = K·r), the scaling D [n, 1], E [m, 1] and c.
       rho_vec: [m, 1] per-row ρ.
-      q: [n, B], l, u: [m, B] the scaled bounds; x: [n, B], v: [m, B] the iterate.
+      bounds: ``admm._Bounds``: the scaled q [n, B], l and u [m, B].
+      it: ``admm._Iterate``, x [n, B] and v [m, B].
+      running: [B] bool, the problems that iterate (the others keep their iterate).
       active: [] int32, the iterations that take effect (the rest leave the iterate as is).
-      steps: iterations (at least 1); alpha, sigma: ``admm.Settings``.
+      steps: iterations (at least 1); alpha, sigma, eps_dual_inf: ``admm.Settings``.
       matmul_precision: see :func:`precision`. interpret: run the kernel in Pallas's
         interpreter (any device; for tests). block, warps, preload: problems per program,
         warps per program and whether q, l, u stay in registers (GPU tuning choices).
 
     Returns:
-      (x, v) after ``steps`` − 1 iterations and (x, v) after ``steps``, each [n | m, B].
+      ((x [n, B], v [m, B]) the new iterate, norms [19, B] the fields of ``admm._Norms``).
     """
-    k, r, c, _ = blocks.shape
-    batch = x.shape[1]
-    kkt = kkt_inv[0].reshape(k, c, k, c).transpose(1, 3, 0, 2)       # [c, c, K, K]
-    a_planes = blocks[..., 0].transpose(1, 2, 0)                      # [r, c, K]
-    rho_planes = rho_vec[:, 0].reshape(k, r).T                        # [r, K]
-    inputs = (jnp.reshape(active, (1,)).astype(jnp.int32), kkt, a_planes, rho_planes,
-              *(a.reshape(k, -1, batch) for a in (q, l, u, x, v)))
+    k, r, c, _ = data.A.blocks.shape
+    batch = it.x.shape[1]
+
+    def blocks_of(matrix):                                    # [1, n, n] -> [c, c, K, K]
+        return matrix[0].reshape(k, c, k, c).transpose(1, 3, 0, 2)
+
+    shared = (blocks_of(kkt_inv), blocks_of(data.P), data.A.blocks[..., 0].transpose(1, 2, 0),
+              rho_vec[:, 0].reshape(k, r).T, data.scaling.D[:, 0].reshape(k, c).T,
+              data.scaling.E[:, 0].reshape(k, r).T)
+    vectors = tuple(a.reshape(k, -1, batch) for a in (bounds.q, bounds.l, bounds.u, it.x, it.v))
 
     def whole(shape):
         return pl.BlockSpec(shape, lambda p: (0,) * len(shape))
@@ -168,15 +232,20 @@ def iterate(kkt_inv: jax.Array, blocks: jax.Array, rho_vec: jax.Array, q: jax.Ar
     def columns(width):
         return pl.BlockSpec((k, width, block), lambda p: (0, 0, p))
 
-    out_shape = [jax.ShapeDtypeStruct((k, width, batch), x.dtype) for width in (c, r, c, r)]
     kernel = functools.partial(_kernel, batch=batch, steps=steps, alpha=alpha, sigma=sigma,
+                               eps_dual_inf=eps_dual_inf,
                                dot_precision=precision(matmul_precision), preload=preload)
-    x_before, v_before, x_after, v_after = pl.pallas_call(
-        kernel, out_shape=out_shape, grid=(pl.cdiv(batch, block),),
-        in_specs=[whole((1,)), whole(kkt.shape), whole(a_planes.shape), whole(rho_planes.shape),
+    x, v, norms = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct((k, c, batch), it.x.dtype),
+                   jax.ShapeDtypeStruct((k, r, batch), it.x.dtype),
+                   jax.ShapeDtypeStruct((NORMS, batch), it.x.dtype)],
+        grid=(pl.cdiv(batch, block),),
+        in_specs=[whole((1,)), pl.BlockSpec((block,), lambda p: (p,)),
+                  *(whole(a.shape) for a in shared),
                   columns(c), columns(r), columns(r), columns(c), columns(r)],
-        out_specs=[columns(c), columns(r), columns(c), columns(r)],
+        out_specs=[columns(c), columns(r), pl.BlockSpec((NORMS, block), lambda p: (0, p))],
         compiler_params=pallas_triton.CompilerParams(num_warps=warps, num_stages=1),
-        interpret=interpret)(*inputs)
-    return ((x_before.reshape(k * c, batch), v_before.reshape(k * r, batch)),
-            (x_after.reshape(k * c, batch), v_after.reshape(k * r, batch)))
+        interpret=interpret)(jnp.reshape(active, (1,)).astype(jnp.int32),
+                             running.astype(jnp.int32), *shared, *vectors)
+    return (x.reshape(k * c, batch), v.reshape(k * r, batch)), norms

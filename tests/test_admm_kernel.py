@@ -11,39 +11,57 @@ from mpc_jax.reference_solvers import osqp_solve
 
 
 def random_chunk(rng, blocks=16, rows=5, cols=3, batch=40):
-    """A scaled shared-mode iterate: (kkt_inv, blocks, rho_vec, q, l, u, x, v), float32."""
+    """A scaled shared-mode problem and iterate, float32: (kkt_inv, data, rho_vec, bounds, it);
+    a quarter of the rows have an infinite lower bound, a quarter an infinite upper one."""
     n, m = blocks * cols, blocks * rows
-    root = rng.standard_normal((n, n)) / np.sqrt(n)
 
     def f32(a):
         return jnp.asarray(a, jnp.float32)
 
-    return (f32(root @ root.T / n)[None], f32(rng.standard_normal((blocks, rows, cols, 1))),
-            f32(rng.uniform(0.1, 2.0, (m, 1))), f32(rng.standard_normal((n, batch))),
-            f32(-rng.uniform(0.0, 1.0, (m, batch))), f32(rng.uniform(0.0, 1.0, (m, batch))),
-            f32(rng.standard_normal((n, batch))), f32(rng.standard_normal((m, batch))))
+    root = rng.standard_normal((n, n)) / np.sqrt(n)
+    P = root @ root.T / n
+    l = -rng.uniform(0.0, 1.0, (m, batch))
+    u = rng.uniform(0.0, 1.0, (m, batch))
+    l[rng.random(m) < 0.25] = -admm.INFINITY
+    u[rng.random(m) < 0.25] = admm.INFINITY
+    q = f32(rng.standard_normal((n, batch)))
+    scaling = admm._Scaling(f32(rng.uniform(0.5, 2.0, (n, 1))), f32(rng.uniform(0.5, 2.0, (m, 1))),
+                            f32([0.7]))
+    A = BlockDiagonal(f32(rng.standard_normal((blocks, rows, cols, 1))))
+    data = admm._Data(f32(P)[None], A, scaling)
+    bounds = admm._Bounds(q, f32(l), f32(u), 0.7 * admm._inf(q), admm._inf(q))
+    it = admm._Iterate(f32(rng.standard_normal((n, batch))), f32(rng.standard_normal((m, batch))))
+    return (f32(np.linalg.inv(P + np.eye(n)))[None], data, f32(rng.uniform(0.1, 2.0, (m, 1))),
+            bounds, it)
 
 
 @pytest.mark.parametrize("active", [10, 3])
-def test_the_kernel_runs_the_iterations_of_the_solver(active):
-    """10 iterations of 40 problems in programs of 16 (the last one partly outside the batch):
-    the iterate after 9 and after 10 iterations, of which the first ``active`` take effect, are
-    ``admm._admm_step``'s to float32 rounding."""
-    kkt_inv, blocks, rho_vec, q, l, u, x, v = random_chunk(np.random.default_rng(0))
+def test_the_kernel_runs_the_iterations_and_the_norms_of_the_solver(active, monkeypatch):
+    """10 iterations of 40 problems in programs of 16 (the last one partly outside the batch),
+    of which the first ``active`` take effect and only for the running problems: the new
+    iterate and the 19 norms of the check are ``admm``'s XLA ones to float32 rounding."""
+    kkt_inv, data, rho_vec, bounds, it = random_chunk(np.random.default_rng(0))
     settings = admm.Settings()
-    data = admm._Data(None, BlockDiagonal(blocks), None)
-    bounds = admm._Bounds(q, l, u, None)
-    iterates = [admm._Iterate(x, v)]
+    running = jnp.arange(40) % 5 != 0
+    # The reference computes the two products it otherwise skips where no problem needs them.
+    monkeypatch.setattr(admm, "_unless_needed", lambda needed, norm, like: norm())
+    iterates = [it]
     for _ in range(10):
         iterates.append(admm._admm_step(data, kkt_inv, rho_vec, bounds, iterates[-1], settings))
-    before, after = admm_kernel.iterate(kkt_inv, blocks, rho_vec, q, l, u, x, v,
-                                        jnp.int32(active), steps=10, alpha=settings.alpha,
-                                        sigma=settings.sigma, interpret=True, block=16)
-    for got, want in ((before, iterates[min(active, 9)]), (after, iterates[active])):
-        for got_part, want_part in zip(got, want, strict=True):
-            scale = float(jnp.abs(want_part).max())
-            np.testing.assert_allclose(got_part, want_part, rtol=0, atol=2e-6 * scale)
-    assert not np.allclose(after[0], iterates[active - 1].x, atol=1e-3)
+    before, after = iterates[min(active, 9)], iterates[active]
+    want_it = admm._masked(running, after, it)
+    want_norms = admm._norms(data, rho_vec, bounds, before, after, settings)
+    (x, v), norms = admm_kernel.chunk(kkt_inv, data, rho_vec, bounds, it, running,
+                                      jnp.int32(active), steps=10, alpha=settings.alpha,
+                                      sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf,
+                                      interpret=True, block=16)
+    for got, want in ((x, want_it.x), (v, want_it.v)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * float(jnp.abs(want).max()))
+    np.testing.assert_array_equal(x[:, ~np.asarray(running)], it.x[:, ~np.asarray(running)])
+    assert norms.shape == (len(admm._Norms._fields), 40)
+    for name, got, want in zip(admm._Norms._fields, norms, want_norms, strict=True):
+        scale = max(1.0, float(jnp.abs(want).max()))
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * scale, err_msg=name)
 
 
 def test_a_solve_with_the_kernel_meets_osqps_optimum():
