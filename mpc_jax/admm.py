@@ -127,7 +127,7 @@ class Settings:
     tail_fraction: float = 0.125
     unroll: bool = False
     matmul_precision: str = "highest"
-    iteration_kernel: str = "auto"
+    iteration_kernel: str = "xla"
 
     def __post_init__(self):
         if not 0.0 < self.alpha < 2.0:
@@ -237,7 +237,7 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
           adaptive_rho_interval: int = 25, adaptive_rho_tolerance: float = 5.0,
           check_termination: int = 5, scaling: int = 10, tail_fraction: float = 0.125,
           unroll: bool = False, matmul_precision: str = "highest",
-          iteration_kernel: str = "auto", warm_start: tuple | None = None) -> Solution:
+          iteration_kernel: str = "xla", warm_start: tuple | None = None) -> Solution:
     """Solves min 1/2 xᵀPx + qᵀx s.t. l ≤ Ax ≤ u for a batch of QPs (see the module docstring).
 
     Args:

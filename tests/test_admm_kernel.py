@@ -107,6 +107,6 @@ def test_the_kernel_is_refused_where_it_cannot_run_and_auto_falls_back():
     with pytest.raises(ValueError, match="iteration_kernel"):
         admm.Settings(iteration_kernel="triton")
     # 'auto' off a GPU: the XLA iterations, the same result as asking for them.
-    auto = admm.solve(P, q, few, l, u)
+    auto = admm.solve(P, q, few, l, u, iteration_kernel="auto")
     plain = admm.solve(P, q, few, l, u, iteration_kernel="xla")
     np.testing.assert_array_equal(auto.x, plain.x)

@@ -38,4 +38,4 @@ solver:                            # mpc_jax.admm.Settings (OSQP's names)
   tail_fraction: 0.125
   unroll: false
   matmul_precision: highest
-  iteration_kernel: auto           # auto (one Pallas kernel on a GPU), xla or pallas
+  iteration_kernel: xla            # xla, auto (one Pallas kernel on a GPU) or pallas
