@@ -108,7 +108,8 @@ class Settings:
         after another), 'pallas' (one kernel, :mod:`mpc_jax.admm_kernel`: shared mode, a
         ``BlockDiagonal`` A of a power-of-two number ≥ 16 of blocks, float32; on a device
         other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
-        a GPU where the solve allows it, else 'xla').
+        a GPU where the solve allows it, else 'xla'). The default stays 'xla' until the
+        kernel has been compiled and timed on a GPU (so far it has run in the interpreter).
     """
 
     eps_abs: float = 1e-3
