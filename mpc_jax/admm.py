@@ -108,8 +108,8 @@ class Settings:
         after another), 'pallas' (one kernel, :mod:`mpc_jax.admm_kernel`: shared mode, a
         ``BlockDiagonal`` A of a power-of-two number ≥ 16 of blocks, float32; on a device
         other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
-        a GPU where the solve allows it, else 'xla'). The default stays 'xla' until the
-        kernel has been compiled and timed on a GPU (so far it has run in the interpreter).
+        a GPU where the solve allows it, else 'xla'). The default is 'xla': on an H200 the
+        kernel agrees with it to 1e-6 but took 6.9× as long (batch 1,920, untuned).
     """
 
     eps_abs: float = 1e-3

@@ -18,6 +18,11 @@ scaled by the [K] entries Ā[:, i, j], and the KKT product is c² matrix product
 blocks of the inverse with [K, block] planes. K must be a power of two of at least 16
 (Triton's block shapes; the paper's horizon gives K = 4 feet × 16 steps = 64).
 
+Status: on an H200 (JAX 0.11.2) it compiles and agrees with the XLA path to 1e-6, but with 16
+problems a program and 4 warps it took 6.9× as long as XLA's chunk at batch 1,920 (4.6 against
+0.67 ms) — most likely register spilling of the planes; the tuning arguments of :func:`chunk`
+are there to settle that on a GPU. Hence ``admm.Settings.iteration_kernel`` defaults to 'xla'.
+
 The arithmetic is that of ``admm._admm_step`` and ``admm._norms`` term by term; only the
 summation order of the matrix products and sums differs, so the results agree to float32
 rounding, not bit for bit. The two products that ``admm._norms`` skips unless some problem
