@@ -118,14 +118,17 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
 
     kept = bounds() if preload else None
 
+    def slack(v, l, u):                            # z = Π_[l,u](v)
+        return [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
+
     def slack_dual(v, l, u):                       # admm._slack_dual
-        z = [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
+        z = slack(v, l, u)
         return z, [rho_ref[i, :][:, None] * (v[i] - z[i]) for i in range(r)]
 
     def step(t, state):                            # admm._admm_step
         x, v = state
         q, l, u = kept or bounds()
-        z = [jnp.minimum(jnp.maximum(v[i], l[i]), u[i]) for i in range(r)]
+        z = slack(v, l, u)
         w = [rho_ref[i, :][:, None] * (2.0 * z[i] - v[i]) for i in range(r)]
         rhs = [sigma * x[j] - q[j] + aty for j, aty in enumerate(times_a_transposed(w))]
         x_tilde = times(kkt_ref, rhs)
@@ -161,7 +164,7 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
 
     residual = [ax[i] - z[i] for i in range(r)]
     delta_x = [x[j] - before[0][j] for j in range(c)]
-    z_before = slack_dual(before[1], l, u)[0]
+    z_before = slack(before[1], l, u)
     upper_inf = [u[i] >= INFINITY for i in range(r)]
     lower_inf = [l[i] <= -INFINITY for i in range(r)]
     dy = []
@@ -175,8 +178,7 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
     support = total([jnp.where(upper_inf[i], 0.0, u[i]) * jnp.maximum(dy[i], 0.0)
                      + jnp.where(lower_inf[i], 0.0, l[i]) * jnp.minimum(dy[i], 0.0)
                      for i in range(r)])
-    dx = functools.reduce(jnp.maximum, [jnp.max(jnp.abs(d[j] * delta_x[j]), axis=0)
-                                        for j in range(c)])
+    dx = norm([d[j] * delta_x[j] for j in range(c)])
     tol = (eps_dual_inf * dx)[None, :]
     a_dx = times_a(delta_x)
     in_cone = functools.reduce(jnp.minimum, [jnp.min(jnp.where(
@@ -184,8 +186,7 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
         1.0, 0.0), axis=0) for i in range(r)])
     norms = (norm(residual, e), norm(dual, d), norm(ax, e), norm(z, e), norm(px, d),
              norm(aty, d), norm(residual), norm(ax), norm(z), norm(dual), norm(px), norm(aty),
-             functools.reduce(jnp.maximum, [jnp.max(jnp.abs(e[i] * dy[i]), axis=0)
-                                            for i in range(r)]),
+             norm([e[i] * dy[i] for i in range(r)]),
              support, norm(times_a_transposed(dy), d), dx,
              total([q[j] * delta_x[j] for j in range(c)]), in_cone,
              norm(times(p_ref, delta_x), d))
