@@ -583,15 +583,17 @@ def _polar_dy(delta_y, bounds):
                                jnp.where(lower_inf, jnp.maximum(delta_y, 0.0), delta_y)))
 
 
-def _primal_candidate(norms, settings):
-    """Problems that pass the cheap tests of OSQP's primal infeasibility certificate."""
-    return (norms.dy > DIVISION_TOL) & (norms.support < -settings.eps_prim_inf * norms.dy)
+def _primal_candidate(dy, support, settings):
+    """Problems that pass the cheap tests of OSQP's primal infeasibility certificate (the
+    ``dy`` and ``support`` of :class:`_Norms`)."""
+    return (dy > DIVISION_TOL) & (support < -settings.eps_prim_inf * dy)
 
 
-def _dual_candidate(norms, c, settings):
-    """Problems that pass the cheap tests of OSQP's dual infeasibility certificate."""
-    tol = settings.eps_dual_inf * norms.dx
-    return (norms.dx > DIVISION_TOL) & (norms.q_dx < -c * tol) & (norms.in_cone > 0)
+def _dual_candidate(dx, q_dx, in_cone, c, settings):
+    """Problems that pass the cheap tests of OSQP's dual infeasibility certificate (the
+    ``dx``, ``q_dx`` and ``in_cone`` of :class:`_Norms`)."""
+    tol = settings.eps_dual_inf * dx
+    return (dx > DIVISION_TOL) & (q_dx < -c * tol) & (in_cone > 0)
 
 
 def _unless_needed(needed, norm, like):
@@ -618,19 +620,18 @@ def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
     dx_norm = _inf(D * delta_x)
     tol = settings.eps_dual_inf * dx_norm
     Adx = _a_matvec(data.A, delta_x) / E
-    in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)), axis=0)
-    norms = _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
-                   _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
-                   _inf(Aty), dy_norm, support, jnp.zeros_like(dy_norm), dx_norm,
-                   jnp.sum(bounds.q * delta_x, axis=0), in_cone.astype(dy_norm.dtype),
-                   jnp.zeros_like(dy_norm))
+    in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)),
+                      axis=0).astype(dy_norm.dtype)
+    q_dx = jnp.sum(bounds.q * delta_x, axis=0)
     # The products of the certificates' last tests (Aᵀδy; Pδx, a matrix product in shared
     # mode) only where some problem passed the cheap ones.
-    return norms._replace(
-        aty_dy=_unless_needed(_primal_candidate(norms, settings),
-                              lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm),
-        p_dx=_unless_needed(_dual_candidate(norms, c, settings),
-                            lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm))
+    aty_dy = _unless_needed(_primal_candidate(dy_norm, support, settings),
+                            lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm)
+    p_dx = _unless_needed(_dual_candidate(dx_norm, q_dx, in_cone, c, settings),
+                          lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm)
+    return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
+                  _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
+                  _inf(Aty), dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx)
 
 
 def _check(norms: _Norms, bounds, c, settings) -> _Check:
@@ -645,9 +646,9 @@ def _check(norms: _Norms, bounds, c, settings) -> _Check:
     prim = norms.scaled_primal / (jnp.maximum(norms.scaled_ax, norms.scaled_z) + DIVISION_TOL)
     dual = norms.scaled_dual / (jnp.maximum(jnp.maximum(norms.scaled_px, norms.scaled_aty),
                                             bounds.scaled_q_norm) + DIVISION_TOL)
-    primal_infeasible = (_primal_candidate(norms, settings)
+    primal_infeasible = (_primal_candidate(norms.dy, norms.support, settings)
                          & (norms.aty_dy < settings.eps_prim_inf * norms.dy))
-    dual_infeasible = (_dual_candidate(norms, c, settings)
+    dual_infeasible = (_dual_candidate(norms.dx, norms.q_dx, norms.in_cone, c, settings)
                        & (norms.p_dx < c * settings.eps_dual_inf * norms.dx))
     return _Check(prim_res, dual_res, converged, prim / (dual + DIVISION_TOL), primal_infeasible,
                   dual_infeasible)
