@@ -717,6 +717,22 @@ def _use_kernel(settings: Settings, data: _Data, kkt_inv: jax.Array) -> bool:
                                or jax.default_backend() == "gpu")
 
 
+def _xla_chunk(data: _Data, kkt_inv, rho_vec, bounds: _Bounds, it: _Iterate, running,
+               active_steps, settings: Settings) -> tuple[_Iterate, _Norms]:
+    """``check_termination`` iterations (:func:`_admm_step`) of the ``running`` problems, of
+    which the first ``active_steps`` take effect (None: all), as XLA operations: the new
+    iterate and the check's :class:`_Norms` (what ``admm_kernel.chunk`` computes in one
+    kernel)."""
+    steps = settings.check_termination
+
+    def one(i, current):
+        new = _admm_step(data, kkt_inv, rho_vec, bounds, current, settings)
+        return new if active_steps is None else _masked(i < active_steps, new, current)
+    before = jax.lax.fori_loop(0, steps - 1, one, it, unroll=settings.unroll)
+    after = one(steps - 1, before)
+    return _masked(running, after, it), _norms(data, rho_vec, bounds, before, after, settings)
+
+
 def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
          until_running: int) -> _Loop:
     """ADMM chunks until every problem has stopped, max_iter is reached, or at most
@@ -744,14 +760,8 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
                 eps_dual_inf=settings.eps_dual_inf, matmul_precision=settings.matmul_precision,
                 interpret=jax.default_backend() != "gpu")
             return _Iterate(*it), _Norms(*norms)
-
-        def one(i, it):
-            new = _admm_step(data, loop.kkt_inv, rho_vec, bounds, it, settings)
-            return new if active_steps is None else _masked(i < active_steps, new, it)
-        before = jax.lax.fori_loop(0, steps - 1, one, loop.it, unroll=settings.unroll)
-        after = one(steps - 1, before)
-        return (_masked(running, after, loop.it),
-                _norms(data, rho_vec, bounds, before, after, settings))
+        return _xla_chunk(data, loop.kkt_inv, rho_vec, bounds, loop.it, running, active_steps,
+                          settings)
 
     def adapt_rho(loop, it, chk, status, rho_vec):
         ratio = chk.ratio
@@ -874,6 +884,14 @@ def _solve(P, q, A, l, u, x0, y0, *, settings: Settings) -> Solution:
 
 
 def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
+    problem, loop = _setup(P, q, A, l, u, x0, y0, settings)
+    result = _finish(problem, loop, settings, P.shape[0] == 1, q.shape[1], first_level=True)
+    return jax.tree.map(lambda a: a.T, result)
+
+
+def _setup(P, q, A, l, u, x0, y0, settings: Settings) -> tuple[_Problem, _Loop]:
+    """The scaled problem of a batch-last solve and its first loop state: the bounds checked,
+    the Ruiz scaling, ρ, the warm start and the first factorisation."""
     shared = P.shape[0] == 1
     batch = q.shape[1]
     P, q, A, l, u, status0 = _sanitise(P, q, A, l, u)
@@ -898,8 +916,5 @@ def _solve_scaled(P, q, A, l, u, x0, y0, settings: Settings) -> Solution:
     kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
     status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
     no_residual = jnp.zeros(batch, q.dtype)
-    loop = _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
-                 jnp.zeros((), jnp.int32), no_residual, no_residual)
-
-    result = _finish(problem, loop, settings, shared, batch, first_level=True)
-    return jax.tree.map(lambda a: a.T, result)
+    return problem, _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
+                          jnp.zeros((), jnp.int32), no_residual, no_residual)
