@@ -11,6 +11,7 @@ the exact per-rollout QPs, and the throughput of those exact QPs (each its own P
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcts_jax import contact
-from mpc_jax import admm, condensed, footholds, reference
+from mpc_jax import admm, admm_kernel, condensed, footholds, reference
 from mpc_jax.mpc import MPCSetup, solve_mpc
 from mpc_jax.reference_solvers import OSQPSolver
 
@@ -387,6 +388,102 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
                   f"{100 * row['capped_cost_error_p99']:.2f} %, "
                   f"{row['capped_solve_ms']:.2f} ms", flush=True)
     return rows
+
+
+# The iteration kernel's tuning choices that `bench all` times on a GPU,
+# 'matmul precision:problems per program:warps[:reread]' (see admm_kernel.chunk).
+KERNEL_TUNINGS = ("highest:32:4", "highest:16:4:reread", "TF32_TF32_F32_X3:16:4",
+                  "TF32_TF32_F32_X3:16:4:reread", "TF32_TF32_F32_X3:32:8:reread")
+
+
+def kernel_tuning_keywords(name: str) -> dict:
+    """'precision:block:warps[:reread]' as keywords of ``admm_kernel.chunk``."""
+    precision, block, warps, *rest = name.split(":")
+    if rest not in ([], ["reread"]):
+        raise ValueError(f"kernel tuning {name!r}: want 'precision:block:warps[:reread]'")
+    return {"matmul_precision": precision, "block": int(block), "warps": int(warps),
+            "reread": rest == ["reread"]}
+
+
+def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
+                  repeats: int = 5, seed: int = 0, interpret: bool = False) -> dict:
+    """The iteration kernel with each tuning against XLA's iterations, on the first chunk of
+    a rollout batch (``check_termination`` iterations and the check's norms, the solver's
+    own scaling, ρ and factorisation): µs a chunk (median), the speed-up over XLA's chunk,
+    and how far the kernel's iterate and primal-residual norm are from XLA's (max relative).
+    The kernels compile in parallel threads (about a minute each on a GPU's host); a tuning
+    that does not compile or run is reported with its error. ``interpret`` runs Pallas's
+    interpreter (any device; tests)."""
+    qps = rollout_qps(setup, batch, seed)
+    settings = admm.Settings(**dataclasses.asdict(setup.solver))
+    P, q, A, l, u, x0, y0, _ = admm._canonicalise(qps.P, qps.q, qps.A, qps.l, qps.u, None)
+    with jax.default_matmul_precision(settings.matmul_precision):     # as admm.solve does
+        problem, loop = jax.jit(functools.partial(admm._setup, settings=settings))(
+            P, q, A, l, u, x0, y0)
+    report = {"batch": batch, "steps": settings.check_termination, "rows": []}
+    reason = admm_kernel.supported(loop.kkt_inv, problem.data.A.blocks)
+    if reason:
+        return dict(report, skipped=reason)
+    args = (loop.kkt_inv, problem.data, admm._rho_vector(loop.rho, problem.row_type),
+            problem.bounds, loop.it, loop.status < 0)
+
+    @jax.jit
+    def xla(kkt_inv, data, rho_vec, bounds, it, running):
+        with jax.default_matmul_precision(settings.matmul_precision):
+            return admm._xla_chunk(data, kkt_inv, rho_vec, bounds, it, running, None, settings)
+
+    want_it, want_norms = xla(*args)
+    report["xla_us"] = 1e6 * median_time(xla, *args, repeats=repeats)
+
+    def compiled(name):
+        start = time.perf_counter()
+        try:
+            fn = jax.jit(functools.partial(
+                admm_kernel.chunk, steps=settings.check_termination, alpha=settings.alpha,
+                sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf, interpret=interpret,
+                **kernel_tuning_keywords(name)))
+            program = fn.lower(*args, settings.check_termination).compile()
+            return program, time.perf_counter() - start
+        except Exception as error:      # e.g. a precision the device has no dot for
+            return error, time.perf_counter() - start
+
+    with concurrent.futures.ThreadPoolExecutor(max(1, len(tunings))) as pool:
+        programs = list(pool.map(compiled, tunings))
+    for name, (fn, compile_s) in zip(tunings, programs, strict=True):
+        row = {"tuning": name, "compile_s": compile_s}
+        try:
+            if isinstance(fn, Exception):
+                raise fn
+            (x, _), norms = fn(*args, settings.check_termination)
+            row["us"] = 1e6 * median_time(fn, *args, settings.check_termination,
+                                          repeats=repeats)
+            row["speedup_over_xla"] = report["xla_us"] / row["us"]
+            row["iterate_difference"] = float(jnp.abs(x - want_it.x).max()
+                                              / jnp.abs(want_it.x).max())
+            row["primal_norm_difference"] = float(jnp.abs(norms[0] - want_norms.primal).max()
+                                                  / jnp.abs(want_norms.primal).max())
+        except Exception as error:
+            row["error"] = f"{type(error).__name__}: {str(error)[-300:]}"
+        report["rows"].append(row)
+    timed = [row for row in report["rows"] if "us" in row]
+    report["best"] = min(timed, key=lambda row: row["us"])["tuning"] if timed else None
+    return report
+
+
+def print_kernel_tuning(report: dict) -> None:
+    if "skipped" in report:
+        print(f"iteration kernel: not run ({report['skipped']})", flush=True)
+        return
+    print(f"iteration kernel, one chunk of {report['steps']} iterations + the check's norms, "
+          f"batch {report['batch']}: XLA {report['xla_us']:.0f} µs", flush=True)
+    for row in report["rows"]:
+        if "error" in row:
+            print(f"  {row['tuning']:<30} failed: {row['error'][:200]}", flush=True)
+            continue
+        print(f"  {row['tuning']:<30} {row['us']:8.0f} µs ({row['speedup_over_xla']:.2f}x XLA), "
+              f"iterate {row['iterate_difference']:.1e} and primal norm "
+              f"{row['primal_norm_difference']:.1e} from XLA's; compiled in "
+              f"{row['compile_s']:.0f} s", flush=True)
 
 
 def print_breakdown(row: dict) -> None:

@@ -19,9 +19,13 @@ blocks of the inverse with [K, block] planes. K must be a power of two of at lea
 (Triton's block shapes; the paper's horizon gives K = 4 feet × 16 steps = 64).
 
 Status: on an H200 (JAX 0.11.2) it compiles and agrees with the XLA path to 1e-6, but with 16
-problems a program and 4 warps it took 6.9× as long as XLA's chunk at batch 1,920 (4.6 against
-0.67 ms) — most likely register spilling of the planes; the tuning arguments of :func:`chunk`
-are there to settle that on a GPU. Hence ``admm.Settings.iteration_kernel`` defaults to 'xla'.
+problems a program, 4 warps and ``highest`` products it took 6.9× as long as XLA's chunk at
+batch 1,920 (4.6 against 0.67 ms), most likely from register spilling. The likely causes are
+the FMA lowering of float32 dots, where ``TF32_TF32_F32_X3`` uses the tensor cores instead,
+and the KKT inverse's blocks hoisted out of the loop into registers, which ``reread`` stops.
+The tuning arguments of :func:`chunk` are there to settle it on a GPU
+(``mcts_gait.bench_qp.kernel_tuning``, run by ``mcts-gait bench all --device gpu``). Hence
+``admm.Settings.iteration_kernel`` defaults to 'xla'.
 
 The arithmetic is that of ``admm._admm_step`` and ``admm._norms`` term by term; only the
 summation order of the matrix products and sums differs, so the results agree to float32
@@ -42,6 +46,7 @@ MIN_BLOCKS = 16           # Triton's smallest matrix-product dimension
 BLOCK = 32                # problems (columns) per program
 WARPS = 4
 PRELOAD = False           # q, l, u read at every iteration
+REREAD = False            # the KKT inverse's blocks read where the compiler puts them
 INFINITY = 1e20           # admm.INFINITY: bounds at or beyond it are infinite
 NORMS = 19                # the fields of admm._Norms, in order
 
@@ -79,12 +84,16 @@ def _index(i: int) -> jax.Array:
 
 def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_ref, q_ref, l_ref,
             u_ref, x_ref, v_ref, x_out_ref, v_out_ref, norms_ref, *, batch: int, steps: int,
-            alpha: float, sigma: float, eps_dual_inf: float, dot_precision, preload: bool):
+            alpha: float, sigma: float, eps_dual_inf: float, dot_precision, preload: bool,
+            reread: bool):
     """One program: ``steps`` iterations of its ``block`` problems (columns; those past
     ``batch`` are neither read nor written), of which the first ``active_ref[0]`` take effect
     and only for the running ones, then the check's norms. Column refs are [K, width, block]
     views of the [K·width, B] vectors; q, l and u are read once (``preload``) or at every
-    iteration (from the cache: fewer registers)."""
+    iteration (from the cache: fewer registers). With ``reread`` the KKT inverse's blocks are
+    read at every iteration from an address that depends on the iteration (``active_ref[1]``
+    is 0, which the compiler cannot know), so that they are not hoisted out of the loop into
+    registers (c² [K, K] blocks: 288 registers a thread at K = 64 and 4 warps)."""
     r, c = a_ref.shape[0], a_ref.shape[1]
     block = x_ref.shape[-1]
     columns = pl.program_id(0) * block + jnp.arange(block) < batch
@@ -106,11 +115,11 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
     def times_a_transposed(y):                     # Aᵀ y: c planes of r
         return [sum((a(i, j) * y[i] for i in range(1, r)), a(0, j) * y[0]) for j in range(c)]
 
-    def times(matrix_ref, x):                      # [c, c] blocks of [K, K] times c planes
-        return [sum((jnp.dot(matrix_ref[j, jj], x[jj], precision=dot_precision,
-                             preferred_element_type=jnp.float32) for jj in range(1, c)),
-                    jnp.dot(matrix_ref[j, 0], x[0], precision=dot_precision,
-                            preferred_element_type=jnp.float32)) for j in range(c)]
+    def times(matrix_ref, x, offset=0):            # [c, c] blocks of [K, K] times c planes
+        def product(j, jj):                         # (offset: 0, at a run-time address)
+            return jnp.dot(matrix_ref[j + offset, jj], x[jj], precision=dot_precision,
+                           preferred_element_type=jnp.float32)
+        return [sum((product(j, jj) for jj in range(1, c)), product(j, 0)) for j in range(c)]
 
     def bounds():
         return ([load(q_ref, j) for j in range(c)], [load(l_ref, i) for i in range(r)],
@@ -131,7 +140,7 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
         z = slack(v, l, u)
         w = [rho_ref[i, :][:, None] * (2.0 * z[i] - v[i]) for i in range(r)]
         rhs = [sigma * x[j] - q[j] + aty for j, aty in enumerate(times_a_transposed(w))]
-        x_tilde = times(kkt_ref, rhs)
+        x_tilde = times(kkt_ref, rhs, jnp.bitwise_and(t, active_ref[1]) if reread else 0)
         z_tilde = times_a(x_tilde)
         keep = t < active_ref[0]
         return ([jnp.where(keep, alpha * x_tilde[j] + (1.0 - alpha) * x[j], x[j])
@@ -196,11 +205,11 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
 
 @functools.partial(jax.jit, static_argnames=("steps", "alpha", "sigma", "eps_dual_inf",
                                              "matmul_precision", "interpret", "block", "warps",
-                                             "preload"))
+                                             "preload", "reread"))
 def chunk(kkt_inv: jax.Array, data, rho_vec: jax.Array, bounds, it, running: jax.Array,
           active: jax.Array, *, steps: int, alpha: float, sigma: float, eps_dual_inf: float,
           matmul_precision: str = "highest", interpret: bool = False, block: int = BLOCK,
-          warps: int = WARPS, preload: bool = PRELOAD):
+          warps: int = WARPS, preload: bool = PRELOAD, reread: bool = REREAD):
     """``steps`` ADMM iterations (``admm._admm_step``) of a shared-mode batch and the norms
     of the check after them (``admm._norms``), in one kernel.
 
@@ -240,18 +249,19 @@ def chunk(kkt_inv: jax.Array, data, rho_vec: jax.Array, bounds, it, running: jax
 
     kernel = functools.partial(_kernel, batch=batch, steps=steps, alpha=alpha, sigma=sigma,
                                eps_dual_inf=eps_dual_inf,
-                               dot_precision=precision(matmul_precision), preload=preload)
+                               dot_precision=precision(matmul_precision), preload=preload,
+                               reread=reread)
     x, v, norms = pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct((k, c, batch), it.x.dtype),
                    jax.ShapeDtypeStruct((k, r, batch), it.x.dtype),
                    jax.ShapeDtypeStruct((NORMS, batch), it.x.dtype)],
         grid=(pl.cdiv(batch, block),),
-        in_specs=[whole((1,)), pl.BlockSpec((block,), lambda p: (p,)),
+        in_specs=[whole((2,)), pl.BlockSpec((block,), lambda p: (p,)),
                   *(whole(a.shape) for a in shared),
                   columns(c), columns(r), columns(r), columns(c), columns(r)],
         out_specs=[columns(c), columns(r), pl.BlockSpec((NORMS, block), lambda p: (0, p))],
         compiler_params=pallas_triton.CompilerParams(num_warps=warps, num_stages=1),
-        interpret=interpret)(jnp.reshape(active, (1,)).astype(jnp.int32),
+        interpret=interpret)(jnp.stack([jnp.asarray(active, jnp.int32), jnp.int32(0)]),
                              running.astype(jnp.int32), *shared, *vectors)
     return (x.reshape(k * c, batch), v.reshape(k * r, batch)), norms

@@ -35,11 +35,12 @@ def random_chunk(rng, blocks=16, rows=5, cols=3, batch=40):
             bounds, it)
 
 
-@pytest.mark.parametrize("active", [10, 3])
-def test_the_kernel_runs_the_iterations_and_the_norms_of_the_solver(active, monkeypatch):
+@pytest.mark.parametrize("active, reread", [(10, False), (3, True)])
+def test_the_kernel_runs_the_iterations_and_the_norms_of_the_solver(active, reread, monkeypatch):
     """10 iterations of 40 problems in programs of 16 (the last one partly outside the batch),
     of which the first ``active`` take effect and only for the running problems: the new
-    iterate and the 19 norms of the check are ``admm``'s XLA ones to float32 rounding."""
+    iterate and the 19 norms of the check are ``admm``'s XLA ones to float32 rounding, with
+    the KKT inverse read once or at every iteration (``reread``)."""
     kkt_inv, data, rho_vec, bounds, it = random_chunk(np.random.default_rng(0))
     settings = admm.Settings()
     running = jnp.arange(40) % 5 != 0
@@ -54,7 +55,7 @@ def test_the_kernel_runs_the_iterations_and_the_norms_of_the_solver(active, monk
     (x, v), norms = admm_kernel.chunk(kkt_inv, data, rho_vec, bounds, it, running,
                                       jnp.int32(active), steps=10, alpha=settings.alpha,
                                       sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf,
-                                      interpret=True, block=16)
+                                      interpret=True, block=16, reread=reread)
     for got, want in ((x, want_it.x), (v, want_it.v)):
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * float(jnp.abs(want).max()))
     np.testing.assert_array_equal(x[:, ~np.asarray(running)], it.x[:, ~np.asarray(running)])
@@ -110,3 +111,24 @@ def test_the_kernel_is_refused_where_it_cannot_run_and_auto_falls_back():
     auto = admm.solve(P, q, few, l, u, iteration_kernel="auto")
     plain = admm.solve(P, q, few, l, u, iteration_kernel="xla")
     np.testing.assert_array_equal(auto.x, plain.x)
+
+
+def test_the_tuning_benchmark_times_each_choice_and_reports_the_ones_that_fail():
+    """`bench all`'s kernel tuning on 40 rollout QPs in Pallas's interpreter: each tuning that
+    runs gives XLA's iterate to float32 rounding of these ill-conditioned problems (the
+    solver's own scaling and factorisation), one the CPU has no dot for is reported with its
+    error, and a malformed tuning name is refused."""
+    from mcts_gait import bench_qp
+    from mpc_jax.mpc import MPCSetup
+
+    report = bench_qp.kernel_tuning(MPCSetup(), batch=40, repeats=1, interpret=True,
+                                    tunings=("highest:16:4", "highest:16:4:reread",
+                                             "TF32_TF32_F32_X3:16:4"))
+    timed, failed = report["rows"][:2], report["rows"][2]
+    for row in timed:
+        assert row["us"] > 0 and row["speedup_over_xla"] > 0
+        assert row["iterate_difference"] < 1e-2 and row["primal_norm_difference"] < 1e-2
+    assert "TF32_TF32_F32_X3" in failed["error"] and "us" not in failed
+    assert report["best"] in ("highest:16:4", "highest:16:4:reread")
+    with pytest.raises(ValueError, match="precision:block:warps"):
+        bench_qp.kernel_tuning_keywords("highest:16:4:fast")
