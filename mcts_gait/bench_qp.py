@@ -415,7 +415,7 @@ def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
     that does not compile or run is reported with its error. ``interpret`` runs Pallas's
     interpreter (any device; tests)."""
     qps = rollout_qps(setup, batch, seed)
-    settings = admm.Settings(**dataclasses.asdict(setup.solver))
+    settings = setup.solver
     P, q, A, l, u, x0, y0, _ = admm._canonicalise(qps.P, qps.q, qps.A, qps.l, qps.u, None)
     with jax.default_matmul_precision(settings.matmul_precision):     # as admm.solve does
         problem, loop = jax.jit(functools.partial(admm._setup, settings=settings))(
@@ -451,9 +451,10 @@ def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
         programs = list(pool.map(compiled, tunings))
     for name, (fn, compile_s) in zip(tunings, programs, strict=True):
         row = {"tuning": name, "compile_s": compile_s}
+        if isinstance(fn, Exception):
+            report["rows"].append(dict(row, error=_error_text(fn)))
+            continue
         try:
-            if isinstance(fn, Exception):
-                raise fn
             (x, _), norms = fn(*args, settings.check_termination)
             row["us"] = 1e6 * median_time(fn, *args, settings.check_termination,
                                           repeats=repeats)
@@ -462,12 +463,16 @@ def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
                                               / jnp.abs(want_it.x).max())
             row["primal_norm_difference"] = float(jnp.abs(norms[0] - want_norms.primal).max()
                                                   / jnp.abs(want_norms.primal).max())
-        except Exception as error:
-            row["error"] = f"{type(error).__name__}: {str(error)[-300:]}"
+        except Exception as error:      # e.g. out of the device's resources at run time
+            row["error"] = _error_text(error)
         report["rows"].append(row)
     timed = [row for row in report["rows"] if "us" in row]
     report["best"] = min(timed, key=lambda row: row["us"])["tuning"] if timed else None
     return report
+
+
+def _error_text(error: Exception) -> str:
+    return f"{type(error).__name__}: {str(error)[-300:]}"
 
 
 def print_kernel_tuning(report: dict) -> None:
