@@ -110,8 +110,23 @@ class Distinct(NamedTuple):
     count: jax.Array
 
 
+def _sort_keys(sequences: jax.Array) -> list[jax.Array]:
+    """The columns of ``sequences`` [R, H] (contact indices, each below ``NUM_CONTACTS``)
+    packed into int32 keys [R], seven columns of 4 bits a key, the first columns the most
+    significant: the keys in order sort the rows lexicographically, with few sort keys."""
+    bits = (contact.NUM_CONTACTS - 1).bit_length()
+    per_key = 31 // bits
+    keys = []
+    for start in range(0, sequences.shape[1], per_key):
+        chunk = sequences[:, start:start + per_key].astype(jnp.int32)
+        shifts = bits * jnp.arange(chunk.shape[1] - 1, -1, -1, dtype=jnp.int32)
+        keys.append(jnp.sum(jnp.left_shift(chunk, shifts), axis=1, dtype=jnp.int32))
+    return keys
+
+
 def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
-    """The distinct sequences among the valid rows of ``sequences`` [R, H] (``valid`` [R]).
+    """The distinct sequences among the valid rows of ``sequences`` [R, H] of contact indices
+    (``valid`` [R]).
 
     An expansion's random completions repeat: deep nodes leave few steps to draw (from depth
     H − 1 every completion is the same), so its M rollouts hold far fewer distinct schedules
@@ -119,8 +134,8 @@ def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
     minimum as solving all M. Rows are sorted lexicographically (invalid rows last), so
     equal sequences are adjacent.
     """
-    rows, horizon = sequences.shape
-    keys = tuple(sequences[:, j] for j in reversed(range(horizon))) + ((~valid).astype(jnp.int32),)
+    rows = sequences.shape[0]
+    keys = tuple(reversed(_sort_keys(sequences))) + ((~valid).astype(jnp.int32),)
     order = jnp.lexsort(keys)
     ordered, ordered_valid = sequences[order], valid[order]
     changes = jnp.concatenate([jnp.ones(1, bool), jnp.any(ordered[1:] != ordered[:-1], axis=1)])

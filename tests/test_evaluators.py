@@ -98,10 +98,14 @@ def test_rollouts_score_each_node_by_its_own_completions():
 
 
 def test_distinct_finds_each_valid_sequence_once_with_its_count():
+    """Against numpy's unique rows, ids in lexicographic order: horizons up to 16 (the rows'
+    sort keys pack seven columns each) and all 16 contact indices."""
     rng = np.random.default_rng(0)
-    for _ in range(10):
-        rows, horizon = int(rng.integers(1, 60)), int(rng.integers(1, 5))
-        sequences = rng.integers(0, 3, (rows, horizon)).astype(np.int32)
+    for trial in range(16):
+        rows, horizon = int(rng.integers(1, 60)), int(rng.integers(1, 17))
+        high = 3 if trial % 2 else contact.NUM_CONTACTS
+        sequences = rng.integers(0, high, (rows, horizon)).astype(np.int32)
+        sequences[rng.integers(0, rows, rows // 2)] = sequences[0]       # repeats
         valid = rng.random(rows) < 0.7
         found = jax.tree.map(np.asarray, simulate.distinct(jnp.asarray(sequences),
                                                            jnp.asarray(valid)))
@@ -109,7 +113,7 @@ def test_distinct_finds_each_valid_sequence_once_with_its_count():
         count = int(found.count)
         assert count == len(expected)
         representatives = sequences[found.first[:count]]
-        assert len({tuple(r) for r in representatives}) == count
+        np.testing.assert_array_equal(representatives.reshape(count, horizon), expected)
         # every valid row maps to its own sequence, and each weight counts its valid rows
         np.testing.assert_array_equal(sequences[found.first[found.index]][valid],
                                       sequences[valid])
