@@ -108,8 +108,9 @@ class Settings:
         after another), 'pallas' (one kernel, :mod:`mpc_jax.admm_kernel`: shared mode, a
         ``BlockDiagonal`` A of a power-of-two number ≥ 16 of blocks, float32; on a device
         other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
-        a GPU where the solve allows it, else 'xla'). The default is 'xla': on an H200 the
-        kernel agrees with it to 1e-6 but took 6.9× as long (batch 1,920, untuned).
+        a GPU where the solve allows it, else 'xla'). The default is 'xla': on an H100 the
+        kernel agrees with it but is slower (batch 1,920, ten iterations and a check: 7.7 ms
+        with 'highest' products, 0.95 ms with 'TF32_TF32_F32_X3', XLA 0.67 ms).
     """
 
     eps_abs: float = 1e-3

@@ -18,14 +18,16 @@ scaled by the [K] entries Ā[:, i, j], and the KKT product is c² matrix product
 blocks of the inverse with [K, block] planes. K must be a power of two of at least 16
 (Triton's block shapes; the paper's horizon gives K = 4 feet × 16 steps = 64).
 
-Status: on an H200 (JAX 0.11.2) it compiles and agrees with the XLA path to 1e-6, but with 16
-problems a program, 4 warps and ``highest`` products it took 6.9× as long as XLA's chunk at
-batch 1,920 (4.6 against 0.67 ms), most likely from register spilling. The likely causes are
-the FMA lowering of float32 dots, where ``TF32_TF32_F32_X3`` uses the tensor cores instead,
-and the KKT inverse's blocks hoisted out of the loop into registers, which ``reread`` stops.
-The tuning arguments of :func:`chunk` are there to settle it on a GPU
-(``mcts_gait.bench_qp.kernel_tuning``, run by ``mcts-gait bench all --device gpu``). Hence
-``admm.Settings.iteration_kernel`` defaults to 'xla'.
+Status: it compiles and agrees with the XLA path, but it is slower. On an H200 (JAX 0.11.2),
+16 problems a program, 4 warps and ``highest`` products: 4.6 ms against XLA's 0.67 ms for ten
+iterations and the check at batch 1,920. On an H100 (``mcts_gait.bench_qp.kernel_tuning``, the
+grid that ``mcts-gait bench all --device gpu`` times): ``highest`` 7.7 ms (32 problems, 4
+warps) and 6.0 ms (16, 4, ``reread``); ``TF32_TF32_F32_X3`` 0.95 ms (16, 4), 0.99 ms with
+``reread`` and 1.10 ms (32, 8, ``reread``), against XLA's 0.67 ms. The ``highest`` float32
+dots are the main cost (Triton computes them with FMAs on the CUDA cores): on the tensor cores
+the kernel is eight times faster, but still 1.4× slower than XLA's chain, so
+``admm.Settings.iteration_kernel`` defaults to 'xla'. To run it, pass
+``matmul_precision='TF32_TF32_F32_X3'`` with it.
 
 The arithmetic is that of ``admm._admm_step`` and ``admm._norms`` term by term; only the
 summation order of the matrix products and sums differs, so the results agree to float32
