@@ -74,6 +74,46 @@ def jit_solve(settings: dict):
     return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
 
 
+def compile_in_parallel(jobs) -> list[tuple[object, float]]:
+    """Compiles ``jobs``, a sequence of (jitted function, argument tuple), in threads: XLA
+    compiles outside the GIL, and a GPU's host takes up to a minute for one solve, one after
+    another. Arguments may be arrays or ``jax.ShapeDtypeStruct``; a later call of the function
+    with arguments of those shapes uses the program compiled here, and a job that repeats an
+    earlier one (the same function, argument shapes and dtypes) is compiled once. Returns one
+    (compiled program or the exception that stopped it, seconds) a job, in order."""
+    def signature(job):
+        fn, args = job
+        leaves, tree = jax.tree.flatten(args)
+        return id(fn), tree, tuple((np.shape(a), str(getattr(a, "dtype", type(a))))
+                                   for a in leaves)
+
+    def one(job):
+        fn, args = job
+        start = time.perf_counter()
+        try:
+            return fn.lower(*args).compile(), time.perf_counter() - start
+        except Exception as error:      # noqa: BLE001 - e.g. a precision the device lacks
+            return error, time.perf_counter() - start
+
+    jobs = list(jobs)
+    first = {}
+    for job in jobs:
+        first.setdefault(signature(job), job)
+    with concurrent.futures.ThreadPoolExecutor(max(1, min(len(first), 16))) as pool:
+        results = dict(zip(first, pool.map(one, first.values()), strict=True))
+    return [results[signature(job)] for job in jobs]
+
+
+def compile_all(jobs) -> float:
+    """:func:`compile_in_parallel`, raising the first compile error; returns the wall
+    seconds."""
+    start = time.perf_counter()
+    for program, _ in compile_in_parallel(jobs):
+        if isinstance(program, Exception):
+            raise program
+    return time.perf_counter() - start
+
+
 def median_time(fn, *args, repeats: int) -> float:
     """Median wall time [s] of ``fn(*args)`` over ``repeats`` calls, after one warm-up call."""
     jax.block_until_ready(fn(*args))
@@ -104,12 +144,10 @@ def _osqp_rate(qps, count: int, settings: admm.Settings):
     return count / elapsed, np.array(costs), np.array(iterations)
 
 
-def _exact_costs(problem, schedules, setup: MPCSetup, repeats: int):
+def _exact_costs(build_exact, solve, problem, schedules, repeats: int):
     """(P̃, status, median solve time [s]) of the exact per-rollout QPs of the given schedules
     (each its own P: batched mode, what ``planner.rollout_model: exact`` solves)."""
-    qps = jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))(
-        problem, schedules)
-    solve = jit_solve(dataclasses.asdict(setup.solver))
+    qps = build_exact(problem, schedules)
     solution = solve(qps)
     return (np.asarray(qps.cost(solution.x)), np.asarray(solution.status),
             median_time(solve, qps, repeats=repeats))
@@ -158,16 +196,16 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
         fixed_settings = dict(settings, max_iter=iterations, eps_abs=1e-12, eps_rel=1e-12,
                               eps_prim_inf=1e-12, eps_dual_inf=1e-12, adaptive_rho=False,
                               tail_fraction=0.0)
-        fn = jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **fixed_settings).x)
-        return median_time(fn, qps, repeats=repeats)
+        return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **fixed_settings).x)
 
     check = setup.solver.check_termination
     low, high = check, check * 11
-    t_low, t_high = fixed(low), fixed(high)
+    programs = (fixed(low), fixed(high), jit_solve(settings))
+    compile_all([(fn, (qps,)) for fn in programs])
+    t_low, t_high, total = (median_time(fn, qps, repeats=repeats) for fn in programs)
     per_iteration = max(t_high - t_low, 0.0) / (high - low)
     setup_time = max(t_low - low * per_iteration, 0.0)
-    solve = jit_solve(settings)
-    total = median_time(solve, qps, repeats=repeats)
+    solve = programs[2]
     solution = solve(qps)
     iterations = np.asarray(solution.iterations)
     at_median = setup_time + float(np.median(iterations)) * per_iteration
@@ -251,21 +289,27 @@ def precision_sweep(setup: MPCSetup, batches=(1920, 122880),
     solve (of the first ``compared`` QPs). A precision the device rejects gets a row with its
     error instead of figures."""
     settings = dataclasses.asdict(setup.solver)
+    solves = {precision: jit_solve(dict(settings, matmul_precision=precision))
+              for precision in precisions}
+    qps_of = {batch: rollout_qps(setup, batch, seed) for batch in batches}
+    programs = iter(compile_in_parallel([(solves[precision], (qps,)) for qps in qps_of.values()
+                                         for precision in precisions]))
     rows = []
-    for batch in batches:
-        qps = rollout_qps(setup, batch, seed)
+    for batch, qps in qps_of.items():
         count = min(batch, compared)
         reference = _float64_costs(_first(qps, count), settings)[0]
         for precision in precisions:
-            solve = jit_solve(dict(settings, matmul_precision=precision))
+            program, _ = next(programs)
             try:
-                seconds = median_time(solve, qps, repeats=repeats)
+                if isinstance(program, Exception):
+                    raise program
+                seconds = median_time(solves[precision], qps, repeats=repeats)
             except Exception as err:      # noqa: BLE001 - an unsupported algorithm: say which
                 rows.append({"batch": batch, "precision": precision, "error": str(err)[:300]})
                 print(f"  batch {batch:>6} {precision:<18} not supported: {str(err)[:120]}",
                       flush=True)
                 continue
-            solution = solve(qps)
+            solution = solves[precision](qps)
             row = _accuracy_row(precision, np.asarray(qps.cost(solution.x))[:count],
                                 np.asarray(solution.iterations),
                                 np.asarray(solution.status), reference)
@@ -390,7 +434,7 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
     return rows
 
 
-# The iteration kernel's tuning choices that `bench all` times on a GPU,
+# The iteration kernel's tuning choices that `bench all --kernel` times on a GPU,
 # 'matmul precision:problems per program:warps[:reread]' (see admm_kernel.chunk).
 KERNEL_TUNINGS = ("highest:32:4", "highest:16:4:reread", "TF32_TF32_F32_X3:16:4",
                   "TF32_TF32_F32_X3:16:4:reread", "TF32_TF32_F32_X3:32:8:reread")
@@ -411,7 +455,7 @@ def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
     a rollout batch (``check_termination`` iterations and the check's norms, the solver's
     own scaling, ρ and factorisation): µs a chunk (median), the speed-up over XLA's chunk,
     and how far the kernel's iterate and primal-residual norm are from XLA's (max relative).
-    The kernels compile in parallel threads (about a minute each on a GPU's host); a tuning
+    The kernels compile in parallel threads (one to three minutes each on a GPU's host); a tuning
     that does not compile or run is reported with its error. ``interpret`` runs Pallas's
     interpreter (any device; tests)."""
     qps = rollout_qps(setup, batch, seed)
@@ -435,20 +479,14 @@ def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
     want_it, want_norms = xla(*args)
     report["xla_us"] = 1e6 * median_time(xla, *args, repeats=repeats)
 
-    def compiled(name):
-        start = time.perf_counter()
-        try:
-            fn = jax.jit(functools.partial(
-                admm_kernel.chunk, steps=settings.check_termination, alpha=settings.alpha,
-                sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf, interpret=interpret,
-                **kernel_tuning_keywords(name)))
-            program = fn.lower(*args, settings.check_termination).compile()
-            return program, time.perf_counter() - start
-        except Exception as error:      # e.g. a precision the device has no dot for
-            return error, time.perf_counter() - start
+    def kernel(name):
+        return jax.jit(functools.partial(
+            admm_kernel.chunk, steps=settings.check_termination, alpha=settings.alpha,
+            sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf, interpret=interpret,
+            **kernel_tuning_keywords(name)))
 
-    with concurrent.futures.ThreadPoolExecutor(max(1, len(tunings))) as pool:
-        programs = list(pool.map(compiled, tunings))
+    programs = compile_in_parallel([(kernel(name), (*args, settings.check_termination))
+                                    for name in tunings])
     for name, (fn, compile_s) in zip(tunings, programs, strict=True):
         row = {"tuning": name, "compile_s": compile_s}
         if isinstance(fn, Exception):
@@ -510,22 +548,33 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
     setup = MPCSetup() if setup is None else setup
     problem, timers = walking_root(setup)
     build = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))
+    build_exact = jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))
     solve = jit_solve(dataclasses.asdict(setup.solver))
+    schedules_of = {batch: rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+                    for batch in batch_sizes}
+    jobs = []
+    for batch, schedules in schedules_of.items():
+        exact = schedules[:min(batch, exact_count)]
+        jobs += [(build, (problem, schedules)),
+                 (solve, (jax.eval_shape(build, problem, schedules),)),
+                 (build_exact, (problem, exact)),
+                 (solve, (jax.eval_shape(build_exact, problem, exact),))]
+    print(f"compiling the builds and solves of {len(batch_sizes)} batch sizes …", flush=True)
+    compile_s = compile_all(jobs)
+    print(f"compiled in {compile_s:.1f} s", flush=True)
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "host": platform.node(),
               "jax": jax.__version__, "horizon": setup.mpc.horizon,
               "variables": setup.mpc.horizon * 12, "rows": setup.mpc.horizon * 20,
-              "solver": dataclasses.asdict(setup.solver), "batches": []}
+              "solver": dataclasses.asdict(setup.solver), "compile_s": compile_s,
+              "batches": []}
     print(f"device {report['device']}, {report['variables']} variables, {report['rows']} rows, "
           f"eps {setup.solver.eps_abs:g}/{setup.solver.eps_rel:g}, rho {setup.solver.rho:g}")
     header = (f"{'batch':>6} {'ours QP/s':>11} {'OSQP QP/s':>10} {'ratio':>7} {'build ms':>9} "
               f"{'solve ms':>9} {'iters med/max':>13} {'OSQP iters':>10} {'dP~ OSQP':>9} "
               f"{'shared err mean/max':>20} {'exact QP/s':>10}")
     print(header)
-    for batch in batch_sizes:
-        print(f"{batch:>6} … compiling and timing", flush=True)
-        key = jax.random.key(seed + batch)
-        schedules = rollout_schedules(key, timers, batch, setup)
+    for batch, schedules in schedules_of.items():
         qps = build(problem, schedules)
         build_time = median_time(build, problem, schedules, repeats=repeats)
         solve_time = median_time(solve, qps, repeats=repeats)
@@ -535,8 +584,8 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         osqp_rate, osqp_costs, osqp_iterations = _osqp_rate(qps, count, setup.solver)
         cost_difference = np.abs(costs[:count] - osqp_costs) / np.abs(osqp_costs)
         exact = min(batch, exact_count)
-        exact_costs, exact_status, exact_time = _exact_costs(problem, schedules[:exact], setup,
-                                                             repeats)
+        exact_costs, exact_status, exact_time = _exact_costs(build_exact, solve, problem,
+                                                             schedules[:exact], repeats)
         shared_error = np.abs(costs[:exact] - exact_costs) / np.abs(exact_costs)
         row = {
             "batch": batch, "qps_per_s": batch / solve_time, "osqp_qps_per_s": osqp_rate,

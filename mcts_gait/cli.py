@@ -178,6 +178,10 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
                        help="planner setting of the planner cases, e.g. "
                             "'planner.rollout_buckets=[120, 480, 960]'")
+    every.add_argument("--kernel", action="store_true",
+                       help="also the iteration kernel (GPU only): its tuning choices against "
+                            "XLA's iterations and the breakdowns with it (each kernel takes "
+                            "1-3 min to compile on a GPU's host)")
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
     soak.add_argument("--duration", type=_positive_float, default=600.0,
                       help="simulated seconds per run (default: 600)")
@@ -595,6 +599,10 @@ def _dispatch(args) -> int:
             check_output_folder(os.path.dirname(os.path.abspath(args.json)), "--json")
         if args.benchmark == "all":
             check_output_folder(args.out)
+            import jax
+            if args.kernel and jax.devices()[0].platform != "gpu":
+                raise UsageError("--kernel: the iteration kernel runs on a GPU; this device "
+                                 f"is a {jax.devices()[0].platform}")
         if args.benchmark in ("planner", "all"):
             _check_networks(args)
         if getattr(args, "precisions", None):

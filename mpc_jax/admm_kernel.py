@@ -21,7 +21,7 @@ blocks of the inverse with [K, block] planes. K must be a power of two of at lea
 Status: it compiles and agrees with the XLA path, but it is slower. On an H200 (JAX 0.11.2),
 16 problems a program, 4 warps and ``highest`` products: 4.6 ms against XLA's 0.67 ms for ten
 iterations and the check at batch 1,920. On an H100 (``mcts_gait.bench_qp.kernel_tuning``, the
-grid that ``mcts-gait bench all --device gpu`` times): ``highest`` 7.7 ms (32 problems, 4
+grid that ``mcts-gait bench all --device gpu --kernel`` times): ``highest`` 7.7 ms (32 problems, 4
 warps) and 6.0 ms (16, 4, ``reread``); ``TF32_TF32_F32_X3`` 0.95 ms (16, 4), 0.99 ms with
 ``reread`` and 1.10 ms (32, 8, ``reread``), against XLA's 0.67 ms. The ``highest`` float32
 dots are the main cost (Triton computes them with FMAs on the CUDA cores): on the tensor cores

@@ -1,0 +1,46 @@
+"""The benchmarks' helpers: programs compiled in parallel are the ones the timed calls run."""
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcts_gait import bench_qp
+
+
+def _compiles(caplog, fn, *args) -> list[str]:
+    """The 'Compiling …' records JAX logs while ``fn(*args)`` runs."""
+    caplog.clear()
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        jax.block_until_ready(fn(*args))
+    return [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+
+
+def test_programs_compiled_in_parallel_serve_the_later_calls(caplog):
+    square = jax.jit(lambda x: x @ x.T)
+    shift = jax.jit(lambda x, y: x + y)
+    a = jnp.arange(12.0).reshape(3, 4)
+    b = jax.ShapeDtypeStruct((5, 2), jnp.float32)
+    jobs = [(square, (a,)), (shift, (a, a)), (square, (b,)), (square, (a,))]
+    results = bench_qp.compile_in_parallel(jobs)
+    assert len(results) == 4
+    assert results[0][0] is results[3][0]              # the same job, compiled once
+    assert results[0][0] is not results[2][0]          # another shape, its own program
+    np.testing.assert_allclose(results[0][0](a), np.asarray(a) @ np.asarray(a).T)
+    assert _compiles(caplog, square, a) == []
+    assert _compiles(caplog, shift, a, a) == []
+    assert _compiles(caplog, square, jnp.ones((5, 2))) == []
+    assert _compiles(caplog, square, jnp.ones((6, 2)))  # not compiled before: it compiles
+
+
+def test_a_job_that_does_not_compile_is_returned_as_its_error():
+    mismatched = jax.jit(lambda x: x @ jnp.ones((3, 3)))
+    fine = jax.jit(jnp.sin)
+    (error, seconds), (program, _) = bench_qp.compile_in_parallel(
+        [(mismatched, (jnp.ones((2, 2)),)), (fine, (jnp.ones(2),))])
+    assert isinstance(error, TypeError) and seconds >= 0
+    np.testing.assert_allclose(program(jnp.ones(2)), np.sin(np.ones(2)), rtol=1e-6)
+    with pytest.raises(TypeError):
+        bench_qp.compile_all([(mismatched, (jnp.ones((2, 2)),))])
