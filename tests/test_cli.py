@@ -80,6 +80,7 @@ BAD_INPUTS = [
     (["bench", "planner", "--json", "{file}/out.json"], "--json {file}: exists and is not a"),
     (["bench", "planner", "--set", "planner.bogus=1"], "--set: unknown key 'bogus'"),
     (["bench", "all", "--set", "sim.push.force=0"], "--set: only planner.* keys apply here"),
+    (["bench", "all", "--kernel"], "--kernel: the iteration kernel runs on a GPU"),
     (["bench", "soak", "--duration", "-1"], "--duration: must be positive"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),
 ]
@@ -127,7 +128,11 @@ def test_version(capsys):
 
 def test_shipped_configs_are_found_by_name_and_are_package_data():
     assert load_run_config("demo") == load_run_config()
-    assert {"demo", "mpc"} <= set(mcts_gait.shipped_configs())
+    assert {"demo", "mpc", "realtime-gpu"} <= set(mcts_gait.shipped_configs())
+    # The real-time GPU config is the demo with the vanilla planner of the H100 runs.
+    assert load_run_config("realtime-gpu") == load_run_config("demo", overrides=[
+        "planner.rollouts=120", "planner.parallel_expansions=8", "planner.max_expansions=96",
+        "planner.rollout_buckets=[120, 480, 960]", "sim.realtime=true", "sim.duration=20"])
     with open(os.path.join(ROOT, "pyproject.toml")) as f:
         assert '"configs/*.yaml"' in f.read()                  # package data (and the wheel test)
 
@@ -143,6 +148,7 @@ def test_a_wheel_ships_the_configs(tmp_path):
     assert "mcts_gait/configs/demo.yaml" in names and "mcts_gait/configs/mpc.yaml" in names
     assert "sim/assets/aliengo.xml" in names
     assert "mcts_gait/configs/generate.yaml" in names
+    assert "mcts_gait/configs/realtime-gpu.yaml" in names
     shipped = [n[len("mcts_gait/"):] for n in names if n.startswith("mcts_gait/value_function/")]
     here = [os.path.relpath(os.path.join(root, f), os.path.join(ROOT, "mcts_gait"))
             for root, _, files in os.walk(os.path.join(ROOT, "mcts_gait", "value_function"))
