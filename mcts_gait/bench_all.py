@@ -105,9 +105,10 @@ def main(args) -> None:
     summary["seconds"] = time.perf_counter() - start
     _write(args.out, "summary", summary)
     print(f"\n== summary ({summary['device']}, {summary['seconds']:.0f} s) ==")
-    print(f"QP: best {best['qps_per_s']:,.0f} QP/s at batch {best['batch']}; batch 1920 "
-          f"{summary['qp_1920']['qps_per_s']:,.0f} QP/s ({summary['qp_1920']['ratio']:.1f}x "
-          "OSQP)" if summary["qp_1920"] else "")
+    at_1920 = summary["qp_1920"]
+    print(f"QP: best {best['qps_per_s']:,.0f} QP/s at batch {best['batch']}"
+          + (f"; batch 1920 {at_1920['qps_per_s']:,.0f} QP/s ({at_1920['ratio']:.1f}x OSQP)"
+             if at_1920 else ""))
     for row in summary["planner"]:
         print(f"planner {row['case']:<20} {row['root']:<8} median {row['plan_ms_median']:7.1f} "
               f"ms, p95 {row['plan_ms_p95']:7.1f} ms, converged "
