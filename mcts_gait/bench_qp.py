@@ -15,6 +15,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import json
+import os
 import platform
 import time
 
@@ -76,8 +77,8 @@ def jit_solve(settings: dict):
 
 def compile_in_parallel(jobs) -> list[tuple[object, float]]:
     """Compiles ``jobs``, a sequence of (jitted function, argument tuple), in threads: XLA
-    compiles outside the GIL, and a GPU's host takes up to a minute for one solve, one after
-    another. Arguments may be arrays or ``jax.ShapeDtypeStruct``; a later call of the function
+    compiles outside the GIL, one thread a core, and a GPU's host takes up to a minute for one
+    solve. Arguments may be arrays or ``jax.ShapeDtypeStruct``; a later call of the function
     with arguments of those shapes uses the program compiled here, and a job that repeats an
     earlier one (the same function, argument shapes and dtypes) is compiled once. Returns one
     (compiled program or the exception that stopped it, seconds) a job, in order."""
@@ -96,10 +97,13 @@ def compile_in_parallel(jobs) -> list[tuple[object, float]]:
             return error, time.perf_counter() - start
 
     jobs = list(jobs)
-    first = {}
+    first: dict = {}
     for job in jobs:
         first.setdefault(signature(job), job)
-    with concurrent.futures.ThreadPoolExecutor(max(1, min(len(first), 16))) as pool:
+    # One thread a core: more only slow each other down (2-core CPU, 8 programs: 15 s with
+    # 2 threads, 17 s with one, 20 s with 8).
+    threads = max(1, min(len(first), os.cpu_count() or 1))
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
         results = dict(zip(first, pool.map(one, first.values()), strict=True))
     return [results[signature(job)] for job in jobs]
 
