@@ -71,8 +71,14 @@ def rollout_qps(setup: MPCSetup, batch: int, seed: int = 0) -> condensed.QP:
 
 def jit_solve(settings: dict):
     """``admm.solve`` of a :class:`condensed.QP` with ``settings`` (a dict of
-    ``admm.Settings``), jitted."""
-    return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings))
+    ``admm.Settings``), jitted; one function for equal settings, so that the benchmarks of one
+    process compile a solve of one shape once."""
+    return _jit_solve(tuple(sorted(settings.items())))
+
+
+@functools.cache
+def _jit_solve(settings: tuple):
+    return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **dict(settings)))
 
 
 def compile_in_parallel(jobs) -> list[tuple[object, float]]:
