@@ -20,6 +20,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from mcts_gait.bench_qp import compile_all
 from sim import mjx_loop
 from train.generate import GenerateConfig, robot_sharding, sharded_round
 
@@ -79,8 +80,8 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
         return jax.vmap(one)(state)
 
     bare = jax.jit(bare_physics)
-    for function in (plan, physics, bare):                   # compile outside the timings
-        jax.block_until_ready(function(state))
+    # Compiled outside the timings, in parallel threads (the planner alone takes minutes).
+    compile_all([(function, (state,)) for function in (plan, physics, bare)])
     repeats = max(1, min(rounds, 3))
     planner_s = _timed(plan, state, repeats)
     loop_s = _timed(physics, state, repeats)
@@ -102,15 +103,27 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
     return result
 
 
+def print_row(r: dict, header: bool = False) -> None:
+    """One robot count's figures as a table row (``header``: the column names before it)."""
+    if header:
+        print(f"{'robots':>7} {'compile s':>9} {'round s':>8} {'trees/min':>10} {'steps/s':>9} "
+              f"{'planner s':>9} {'ctrl+MPC s':>10} {'physics s':>9} {'MB/robot':>8} "
+              f"{'26,563 trees [min]':>18}", flush=True)
+    if r:
+        print(f"{r['robots']:>7} {r['compile_s']:>9.1f} {r['round_s']:>8.2f} "
+              f"{r['trees_per_minute']:>10.1f} {r['robot_steps_per_s']:>9.0f} "
+              f"{r['planner_s']:>9.2f} {r['controller_mpc_s']:>10.2f} {r['physics_s']:>9.2f} "
+              f"{r['memory_mb_per_robot']:>8.1f} {r['minutes_for_paper_dataset']:>18.1f}",
+              flush=True)
+
+
 def main(args, config: GenerateConfig) -> int:
     devices = jax.devices()
     header = (f"bench generate: {len(devices)} {devices[0].platform} device(s) "
               f"({devices[0].device_kind}), M = {config.planner.rollouts}, "
               f"dt = {config.planner.tree_dt} s, horizon {config.planner.horizon} s")
     print(header, flush=True)
-    print(f"{'robots':>7} {'compile s':>9} {'round s':>8} {'trees/min':>10} {'steps/s':>9} "
-          f"{'planner s':>9} {'ctrl+MPC s':>10} {'physics s':>9} {'MB/robot':>8} "
-          f"{'26,563 trees [min]':>18}", flush=True)
+    print_row({}, header=True)
     results = []
     for robots in args.batch:
         if robots % len(devices):
@@ -118,11 +131,7 @@ def main(args, config: GenerateConfig) -> int:
             continue
         r = measure(config, robots, args.rounds)
         results.append(r)
-        print(f"{robots:>7} {r['compile_s']:>9.1f} {r['round_s']:>8.2f} "
-              f"{r['trees_per_minute']:>10.1f} {r['robot_steps_per_s']:>9.0f} "
-              f"{r['planner_s']:>9.2f} {r['controller_mpc_s']:>10.2f} {r['physics_s']:>9.2f} "
-              f"{r['memory_mb_per_robot']:>8.1f} {r['minutes_for_paper_dataset']:>18.1f}",
-              flush=True)
+        print_row(r)
         if args.json:
             with open(args.json, "w") as f:
                 json.dump({"header": header, "devices": len(devices),

@@ -178,6 +178,11 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
                        help="planner setting of the planner cases, e.g. "
                             "'planner.rollout_buckets=[120, 480, 960]'")
+    every.add_argument("--generate-robots", type=_non_negative_int, metavar="N",
+                       help="robots of the MJX dataset-generation benchmark (default: 256 on a "
+                            "GPU, 0 = left out, on a CPU)")
+    every.add_argument("--generate-rounds", type=_positive_int, default=2,
+                       help="timed planning rounds of the generation benchmark (default: 2)")
     every.add_argument("--kernel", action="store_true",
                        help="also the iteration kernel (GPU only): its tuning choices against "
                             "XLA's iterations and the breakdowns with it (each kernel takes "
