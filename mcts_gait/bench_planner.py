@@ -5,12 +5,10 @@ The planners of the paper: (a) vanilla, tree dt 0.08 s, M = 120, horizon 0.64 s;
 value function alone; (e) the action policy (with ``--policy CHECKPOINT``); each from a robot
 trotting at 0.3 m/s and from one just pushed sideways (+0.6 m/s, the velocity a 150 N, 100 ms
 push gives the robot). Per case: median and p95 plan time, expansions, nodes and QPs per plan,
-compile time (the planners compile in parallel threads first, so a case's figure is that of its
-thread beside the others), QPs per expansion (the distinct rollouts solved, bucket padding
-included), the value function's time (its latency per expansion of 16 nodes and per node), then
-the same search under the control loop's 80 ms budget (hybrid: the value function alone in the
-budget's second half) with the fraction of nodes scored by rollouts there (the paper: 39 % at
-M = 5).
+compile time, QPs per expansion (the distinct rollouts solved, bucket padding included), the
+value function's time (its latency per expansion of 16 nodes and per node), then the same search
+under the control loop's 80 ms budget (hybrid: the value function alone in the budget's second
+half) with the fraction of nodes scored by rollouts there (the paper: 39 % at M = 5).
 """
 
 from __future__ import annotations
@@ -27,7 +25,7 @@ import numpy as np
 
 from mcts_gait import VALUE_FUNCTION
 from mcts_gait.bench_objective import planner_config
-from mcts_gait.bench_qp import compile_in_parallel, jit_solve, median_time, walking_root
+from mcts_gait.bench_qp import jit_solve, median_time, walking_root
 from mcts_jax import contact, deadline, evaluators, exhaustive, policy, search, simulate, value
 from mpc_jax.mpc import MPCSetup
 from train.train import load_for_planner
@@ -243,30 +241,6 @@ def run_case(name: str, config: search.PlannerConfig, kind: str | None, setup: M
     return row
 
 
-def _compile_plans(selected, setup: MPCSetup, networks: dict) -> dict[str, float]:
-    """Compiles ``search.plan`` of the rollout and value-function cases in parallel threads
-    (the roots share one program a case); returns each case's compile seconds."""
-    problem, timers = walking_root(setup)
-    root = search.Root(problem, timers)
-    jobs, names = [], []
-    for name, case_config, kind in selected:
-        if kind == "ap":
-            continue
-        value_fn, params = networks[kind] if kind == "vf" else (None, None)
-        jobs.append((search.plan, (jax.random.key(0), root, params), {
-            "config": case_config, "setup": setup,
-            "evaluator": evaluators.for_planner(case_config, setup, value_fn)}))
-        names.append(name)
-    if not jobs:
-        return {}
-    print(f"compiling {len(jobs)} planners …", flush=True)
-    results = compile_in_parallel(jobs)
-    for program, _ in results:
-        if isinstance(program, Exception):
-            raise program
-    return {name: seconds for name, (_, seconds) in zip(names, results, strict=True)}
-
-
 def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
         roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
@@ -293,18 +267,16 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
     print(f"{'case':<20} {'root':<8} {'median ms':>9} {'p95 ms':>8} {'exp':>5} {'nodes':>6} "
           f"{'QPs':>7} {'conv':>5} {'compile s':>9} {'QP/exp':>7} {'VF ms':>6} "
           f"{'VF µs/node':>10} {'budget: ms p95':>14} {'conv':>5} {'exp':>4} {'QP nodes':>8}")
-    selected = [case for case in cases(config, parallel) if case[0][0] in which]
-    compile_seconds = _compile_plans(selected, setup, networks)
     for root_name in roots:
         problem, timers = walking_root(setup, PUSH_VELOCITY if root_name == "pushed" else 0.0)
         root = search.Root(problem, timers)
-        for name, case_config, kind in selected:
-            print(f"{name:<20} {root_name:<8} … timing", flush=True)
+        for name, case_config, kind in cases(config, parallel):
+            if name[0] not in which:
+                continue
+            print(f"{name:<20} {root_name:<8} … compiling and timing", flush=True)
             row = run_case(name, case_config, kind, setup, root, repeats, budget,
                            networks.get(kind), breakdown and name[0] == "a")
             row["root"] = root_name
-            if root_name == roots[0] and name in compile_seconds:
-                row["compile_s"] = compile_seconds[name]      # compiled before, in a thread
             report["cases"].append(row)
             print(f"{name:<20} {root_name:<8} {row['plan_ms_median']:>9.1f} "
                   f"{row['plan_ms_p95']:>8.1f} {row['expansions_median']:>5.0f} "

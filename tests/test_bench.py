@@ -1,7 +1,5 @@
 """The benchmarks' helpers: programs compiled in parallel are the ones the timed calls run."""
 
-import dataclasses
-import functools
 import logging
 
 import jax
@@ -9,9 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcts_gait import bench_planner, bench_qp
-from mcts_jax import evaluators, search
-from mpc_jax.mpc import MPCSetup
+from mcts_gait import bench_qp
 
 
 def _compiles(caplog, fn, *args) -> list[str]:
@@ -48,20 +44,3 @@ def test_a_job_that_does_not_compile_is_returned_as_its_error():
     np.testing.assert_allclose(program(jnp.ones(2)), np.sin(np.ones(2)), rtol=1e-6)
     with pytest.raises(TypeError):
         bench_qp.compile_all([(mismatched, (jnp.ones((2, 2)),))])
-
-
-def test_the_planner_benchmark_times_the_planners_it_compiled_in_parallel(caplog):
-    setup = MPCSetup()
-    setup = dataclasses.replace(setup, mpc=dataclasses.replace(setup.mpc, horizon=6))
-    config = search.PlannerConfig(horizon=0.24, rollouts=4, max_expansions=8,
-                                  rollout_buckets=(16,))
-    selected = [case for case in bench_planner.cases(config, (1, 2)) if case[0][0] == "a"]
-    seconds = bench_planner._compile_plans(selected, setup, {})
-    assert sorted(seconds) == ["a vanilla M=120", "a vanilla M=120 K=2"]
-    assert all(s > 0 for s in seconds.values())
-    problem, timers = bench_qp.walking_root(setup, bench_planner.PUSH_VELOCITY)
-    root = search.Root(problem, timers)                   # another root, the same shapes
-    for _, case_config, _ in selected:
-        plan = functools.partial(search.plan, config=case_config, setup=setup,
-                                 evaluator=evaluators.for_planner(case_config, setup))
-        assert _compiles(caplog, plan, jax.random.key(1), root, None) == []
