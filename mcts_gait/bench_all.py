@@ -11,9 +11,9 @@ with each tensor-core matmul algorithm) and one expansion's rollouts cold and wa
 the parent. ``--kernel`` adds the iteration kernel (``admm.Settings.iteration_kernel``): its
 tuning choices timed against XLA's iterations on one chunk, and the two breakdowns with it; its
 programs take one to three minutes each to compile on a GPU's host, so it is not part of the
-default run. Each benchmark's programs are compiled in parallel threads before it is timed.
-Each JSON is written as soon as its part ends, with the seconds each part took, so a call cut
-short keeps what finished.
+default run. The QP benchmarks' programs, and the generation benchmark's, are compiled in
+parallel threads before they are timed. Each JSON is written as soon as its part ends, with
+the seconds each part took, so a call cut short keeps what finished.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def main(args) -> None:
             setup, 1920, repeats=args.repeats))
         bench_qp.print_kernel_tuning(qp["kernel_tuning"])
         for name, batch in (("breakdown_kernel", 1920), ("breakdown_largest_kernel",
-                                                         max(batches)))[:1 + gpu]:
+                                                         max(batches))):
             qp[name] = part(name, lambda batch=batch: bench_qp.breakdown(
                 setup, batch, repeats=args.repeats, iteration_kernel="auto"))
             bench_qp.print_breakdown(qp[name])
