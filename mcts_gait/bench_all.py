@@ -92,7 +92,8 @@ def main(args) -> None:
               flush=True)
         generation = part("generate", lambda: bench_generate.measure(
             load_generate_config(), robots, args.generate_rounds))
-        bench_generate.print_row(generation, header=True)
+        bench_generate.print_header()
+        bench_generate.print_row(generation)
         _write(args.out, "generate", generation)
         summary["generate"] = {k: generation[k] for k in (
             "robots", "compile_s", "trees_per_minute", "minutes_for_paper_dataset")}

@@ -103,18 +103,20 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
     return result
 
 
-def print_row(r: dict, header: bool = False) -> None:
-    """One robot count's figures as a table row (``header``: the column names before it)."""
-    if header:
-        print(f"{'robots':>7} {'compile s':>9} {'round s':>8} {'trees/min':>10} {'steps/s':>9} "
-              f"{'planner s':>9} {'ctrl+MPC s':>10} {'physics s':>9} {'MB/robot':>8} "
-              f"{'26,563 trees [min]':>18}", flush=True)
-    if r:
-        print(f"{r['robots']:>7} {r['compile_s']:>9.1f} {r['round_s']:>8.2f} "
-              f"{r['trees_per_minute']:>10.1f} {r['robot_steps_per_s']:>9.0f} "
-              f"{r['planner_s']:>9.2f} {r['controller_mpc_s']:>10.2f} {r['physics_s']:>9.2f} "
-              f"{r['memory_mb_per_robot']:>8.1f} {r['minutes_for_paper_dataset']:>18.1f}",
-              flush=True)
+def print_header() -> None:
+    """The column names of :func:`print_row`."""
+    print(f"{'robots':>7} {'compile s':>9} {'round s':>8} {'trees/min':>10} {'steps/s':>9} "
+          f"{'planner s':>9} {'ctrl+MPC s':>10} {'physics s':>9} {'MB/robot':>8} "
+          f"{'26,563 trees [min]':>18}", flush=True)
+
+
+def print_row(r: dict) -> None:
+    """One robot count's figures (of :func:`measure`) as a table row."""
+    print(f"{r['robots']:>7} {r['compile_s']:>9.1f} {r['round_s']:>8.2f} "
+          f"{r['trees_per_minute']:>10.1f} {r['robot_steps_per_s']:>9.0f} "
+          f"{r['planner_s']:>9.2f} {r['controller_mpc_s']:>10.2f} {r['physics_s']:>9.2f} "
+          f"{r['memory_mb_per_robot']:>8.1f} {r['minutes_for_paper_dataset']:>18.1f}",
+          flush=True)
 
 
 def main(args, config: GenerateConfig) -> int:
@@ -123,7 +125,7 @@ def main(args, config: GenerateConfig) -> int:
               f"({devices[0].device_kind}), M = {config.planner.rollouts}, "
               f"dt = {config.planner.tree_dt} s, horizon {config.planner.horizon} s")
     print(header, flush=True)
-    print_row({}, header=True)
+    print_header()
     results = []
     for robots in args.batch:
         if robots % len(devices):

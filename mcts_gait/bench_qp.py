@@ -65,8 +65,14 @@ def rollout_qps(setup: MPCSetup, batch: int, seed: int = 0) -> condensed.QP:
     """One batch of rollout QPs (shared P and A) of random completions from the walking root."""
     problem, timers = walking_root(setup)
     schedules = rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
-    return jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))(
-        problem, schedules)
+    return jit_build(setup)(problem, schedules)
+
+
+@functools.cache
+def jit_build(setup: MPCSetup):
+    """``condensed.build_shared_qps`` (problem, schedules) → QPs of ``setup``, jitted; one
+    function a setup, so a batch size's build compiles once in a process."""
+    return jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))
 
 
 def jit_solve(settings: dict):
@@ -302,14 +308,15 @@ def precision_sweep(setup: MPCSetup, batches=(1920, 122880),
     solves = {precision: jit_solve(dict(settings, matmul_precision=precision))
               for precision in precisions}
     qps_of = {batch: rollout_qps(setup, batch, seed) for batch in batches}
-    programs = iter(compile_in_parallel([(solves[precision], (qps,)) for qps in qps_of.values()
-                                         for precision in precisions]))
+    pairs = [(batch, precision) for batch in qps_of for precision in precisions]
+    programs = dict(zip(pairs, compile_in_parallel(
+        [(solves[precision], (qps_of[batch],)) for batch, precision in pairs]), strict=True))
     rows = []
     for batch, qps in qps_of.items():
         count = min(batch, compared)
         reference = _float64_costs(_first(qps, count), settings)[0]
         for precision in precisions:
-            program, _ = next(programs)
+            program, _ = programs[batch, precision]
             try:
                 if isinstance(program, Exception):
                     raise program
@@ -557,7 +564,7 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
     """Runs the benchmark; returns the figures (also printed)."""
     setup = MPCSetup() if setup is None else setup
     problem, timers = walking_root(setup)
-    build = jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))
+    build = jit_build(setup)
     build_exact = jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))
     solve = jit_solve(dataclasses.asdict(setup.solver))
     schedules_of = {batch: rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
