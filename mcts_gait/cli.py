@@ -164,20 +164,28 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--batch", type=_positive_int, nargs="+",
                        help="QP batch sizes (default: 1 120 1920 30720 122880 on a GPU, "
                             "1 120 1920 7680 on a CPU)")
-    every.add_argument("--repeats", type=_positive_int, default=5,
-                       help="timed repeats per QP batch")
-    every.add_argument("--osqp-count", type=_positive_int, default=200)
-    every.add_argument("--exact-count", type=_positive_int, default=200)
-    every.add_argument("--planner-repeats", type=_positive_int, default=5)
+    every.add_argument("--repeats", type=_positive_int,
+                       help="timed repeats per QP batch (default: 3 on a GPU, 5 on a CPU)")
+    every.add_argument("--osqp-count", type=_positive_int,
+                       help="QPs per batch also solved by OSQP (default: 50 on a GPU, 200 on a "
+                            "CPU)")
+    every.add_argument("--exact-count", type=_positive_int,
+                       help="rollouts per batch also solved with their exact QP (default: 50 "
+                            "on a GPU, 200 on a CPU)")
+    every.add_argument("--planner-repeats", type=_positive_int,
+                       help="timed plans per planner case and root (default: 3 on a GPU, 5 on "
+                            "a CPU)")
     every.add_argument("--budget", type=_positive_float, default=0.08)
     every.add_argument("--cases", nargs="+", default=["a", "b", "c", "d"],
                        choices=["a", "b", "c", "d", "e"])
     every.add_argument("--policy", metavar="DIR", help="action-policy checkpoint of case e")
-    every.add_argument("--parallel", type=_positive_int, nargs="+", default=[1, 2, 4, 8],
-                       help="K, parallel expansions of the vanilla case (default: 1 2 4 8)")
+    every.add_argument("--parallel", type=_positive_int, nargs="+",
+                       help="K, parallel expansions of the vanilla case (default: 4 8 on a "
+                            "GPU, 1 2 4 8 on a CPU)")
     every.add_argument("--set", action="append", metavar="planner.KEY=VALUE",
-                       help="planner setting of the planner cases, e.g. "
-                            "'planner.rollout_buckets=[120, 480, 960]'")
+                       help="planner setting of the planner cases (on a GPU after the default "
+                            "'planner.rollout_buckets=[120, 480, 960]', the ladder of the "
+                            "realtime-gpu config)")
     every.add_argument("--generate-robots", type=_non_negative_int, metavar="N",
                        help="robots of the MJX dataset-generation benchmark (default: 256 on a "
                             "GPU, 0 = left out, on a CPU)")
@@ -608,6 +616,12 @@ def _dispatch(args) -> int:
             if args.kernel and jax.devices()[0].platform != "gpu":
                 raise UsageError("--kernel: the iteration kernel runs on a GPU; this device "
                                  f"is a {jax.devices()[0].platform}")
+            if args.generate_robots:
+                from train.generate import robot_sharding
+                try:
+                    robot_sharding(args.generate_robots)
+                except ValueError as err:
+                    raise UsageError(f"--generate-robots: {err}") from None
         if args.benchmark in ("planner", "all"):
             _check_networks(args)
         if getattr(args, "precisions", None):

@@ -44,3 +44,31 @@ def test_a_job_that_does_not_compile_is_returned_as_its_error():
     np.testing.assert_allclose(program(jnp.ones(2)), np.sin(np.ones(2)), rtol=1e-6)
     with pytest.raises(TypeError):
         bench_qp.compile_all([(mismatched, (jnp.ones((2, 2)),))])
+
+
+def _all_args(argv):
+    from mcts_gait import cli
+    return cli._parser().parse_args(["bench", "all", *argv])
+
+
+def test_bench_all_fills_left_out_arguments_with_the_platforms_defaults():
+    from mcts_gait import bench_all, bench_objective
+    gpu = bench_all.with_defaults(_all_args([]), "gpu")
+    assert (gpu.parallel, gpu.planner_repeats, gpu.generate_robots) == ((4, 8), 3, 256)
+    assert bench_objective.planner_config(gpu.set).rollout_buckets == (120, 480, 960)
+    cpu = bench_all.with_defaults(_all_args([]), "cpu")
+    assert (cpu.parallel, cpu.planner_repeats, cpu.generate_robots) == ((1, 2, 4, 8), 5, 0)
+    assert bench_objective.planner_config(cpu.set) == bench_objective.planner_config([])
+    # What a run gives wins, the same key of --set included.
+    mine = bench_all.with_defaults(_all_args(["--parallel", "2", "--generate-robots", "0",
+                                              "--set", "planner.rollout_buckets=[64]"]), "gpu")
+    assert (mine.parallel, mine.generate_robots, mine.repeats) == ([2], 0, 3)
+    assert bench_objective.planner_config(mine.set).rollout_buckets == (64,)
+
+
+def test_robots_that_do_not_split_over_the_devices_are_refused():
+    from train.generate import robot_sharding
+    device = jax.devices()[0]
+    with pytest.raises(ValueError, match="3 robots do not split over 2 devices"):
+        robot_sharding(3, [device, device])
+    assert robot_sharding(3).mesh.size == len(jax.devices())
