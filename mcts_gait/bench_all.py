@@ -48,7 +48,8 @@ DEFAULTS = {
 
 def with_defaults(args: argparse.Namespace, platform: str) -> argparse.Namespace:
     """``args`` with each argument left out (None) set to the platform's :data:`DEFAULTS`;
-    the default ``--set`` entries come first, so that the run's own override the same key."""
+    the default ``--set`` entries come first, so that the run's own entries of the same key
+    win."""
     defaults = DEFAULTS["gpu" if platform == "gpu" else "cpu"]
     filled = {name: value if getattr(args, name) is None else getattr(args, name)
               for name, value in defaults.items() if name != "set"}
@@ -65,8 +66,9 @@ def _write(out: str, name: str, report: dict) -> str:
 
 
 def main(args) -> None:
-    gpu = jax.devices()[0].platform == "gpu"
-    args = with_defaults(args, jax.devices()[0].platform)
+    platform = jax.devices()[0].platform
+    gpu = platform == "gpu"
+    args = with_defaults(args, platform)
     setup = MPCSetup() if args.setup is None else args.setup
     planner_config = bench_objective.planner_config(args.set)       # bad keys fail first
     batches = tuple(args.batch)
