@@ -15,7 +15,8 @@ programs take one to three minutes each to compile on a GPU's host, so it is not
 default run. The QP benchmarks' programs, and the generation benchmark's, are compiled in
 parallel threads before they are timed. Each JSON is written as soon as its part ends, with
 the seconds each part took, so a call cut short keeps what finished. Arguments left out take
-the platform's :data:`DEFAULTS` (fewer on a GPU: what fits one call).
+the platform's :data:`DEFAULTS` (fewer on a GPU: what fits one call), which the CLI fills in
+before it checks them.
 """
 
 from __future__ import annotations
@@ -66,9 +67,8 @@ def _write(out: str, name: str, report: dict) -> str:
 
 
 def main(args) -> None:
-    platform = jax.devices()[0].platform
-    gpu = platform == "gpu"
-    args = with_defaults(args, platform)
+    """Runs every part; ``args`` as :func:`with_defaults` gives them."""
+    gpu = jax.devices()[0].platform == "gpu"
     setup = MPCSetup() if args.setup is None else args.setup
     planner_config = bench_objective.planner_config(args.set)       # bad keys fail first
     batches = tuple(args.batch)

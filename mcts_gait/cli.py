@@ -613,10 +613,13 @@ def _dispatch(args) -> int:
         if args.benchmark == "all":
             check_output_folder(args.out)
             import jax
-            if args.kernel and jax.devices()[0].platform != "gpu":
+            platform = jax.devices()[0].platform
+            if args.kernel and platform != "gpu":
                 raise UsageError("--kernel: the iteration kernel runs on a GPU; this device "
-                                 f"is a {jax.devices()[0].platform}")
-            if args.generate_robots:
+                                 f"is a {platform}")
+            from mcts_gait import bench_all
+            args = bench_all.with_defaults(args, platform)
+            if args.generate_robots:          # the platform's default count too
                 from train.generate import robot_sharding
                 try:
                     robot_sharding(args.generate_robots)
