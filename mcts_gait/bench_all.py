@@ -103,7 +103,7 @@ def main(args) -> None:
     planner = part("planner", lambda: bench_planner.run(
         repeats=args.planner_repeats, budget=args.budget, setup=setup, config=planner_config,
         which=tuple(args.cases), parallel=tuple(args.parallel), with_optimality=True,
-        policy_checkpoint=args.policy, breakdown=True))
+        policy_checkpoint=args.policy, breakdown=True, compile_first=gpu))
     _write(args.out, "planner", planner)
     summary["planner"] = [{k: row[k] for k in ("case", "root", "plan_ms_median", "plan_ms_p95",
                                                "expansions_median", "converged_fraction",

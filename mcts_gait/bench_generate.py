@@ -1,6 +1,7 @@
 """``mcts-gait bench generate``: dataset-generation speed on MJX, for several robot counts.
 
-Per robot count B (robots sharded over all devices): compile seconds, then the median of
+Per robot count B (robots sharded over all devices): compile seconds (the round and the three
+parts below, compiled together in parallel threads), then the median of
 ``--rounds`` planning rounds once every robot walks, as trees per minute and robot-steps per
 second, split into the planner (``vmap`` of the search), the controller + MPC and the physics
 (80 MJX steps with the controller, minus the same steps without it), each timed alone on the same
@@ -56,17 +57,6 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
     sharding = robot_sharding(robots)
     state = jax.device_put(simulation.init(jax.random.key(0)), sharding)
     round_function = sharded_round(simulation, sharding)
-    start = time.perf_counter()
-    state, record = round_function(state)                    # compiles; robots settle
-    jax.block_until_ready(record)
-    compile_seconds = time.perf_counter() - start
-    seconds, trees = [], []
-    for _ in range(rounds):
-        start = time.perf_counter()
-        state, record = round_function(state)
-        planned = int(jnp.sum(jax.block_until_ready(record.planned)))
-        seconds.append(time.perf_counter() - start)
-        trees.append(planned)
     plan = jax.jit(jax.vmap(simulation._plan))
     physics = jax.jit(jax.vmap(simulation._physics))
 
@@ -80,8 +70,20 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
         return jax.vmap(one)(state)
 
     bare = jax.jit(bare_physics)
-    # Compiled outside the timings, in parallel threads (the planner alone takes minutes).
-    compile_all([(function, (state,)) for function in (plan, physics, bare)])
+    # The round and the three parts timed alone compile together, in parallel threads (the
+    # planner alone takes minutes); compile_s is that pass.
+    start = time.perf_counter()
+    compile_all([(function, (state,)) for function in (round_function, plan, physics, bare)])
+    compile_seconds = time.perf_counter() - start
+    state, record = round_function(state)                    # robots settle
+    jax.block_until_ready(record)
+    seconds, trees = [], []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        state, record = round_function(state)
+        planned = int(jnp.sum(jax.block_until_ready(record.planned)))
+        seconds.append(time.perf_counter() - start)
+        trees.append(planned)
     repeats = max(1, min(rounds, 3))
     planner_s = _timed(plan, state, repeats)
     loop_s = _timed(physics, state, repeats)

@@ -9,6 +9,12 @@ compile time, QPs per expansion (the distinct rollouts solved, bucket padding in
 value function's time (its latency per expansion of 16 nodes and per node), then the same search
 under the control loop's 80 ms budget (hybrid: the value function alone in the budget's second
 half) with the fraction of nodes scored by rollouts there (the paper: 39 % at M = 5).
+
+Each case compiles its programs at its first call (its ``compile_s``), one case after
+another. With ``compile_first`` (on a GPU, where ``bench all`` must fit one short call, and
+one planner takes a minute or more to compile on the host) the long compiles of every case
+(:func:`compile_jobs`) run first, in parallel threads, and ``compile_s`` is then what the first
+call still costs.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 
 from mcts_gait import VALUE_FUNCTION
 from mcts_gait.bench_objective import planner_config
-from mcts_gait.bench_qp import jit_solve, median_time, walking_root
+from mcts_gait.bench_qp import compile_all, jit_solve, median_time, walking_root
 from mcts_jax import contact, deadline, evaluators, exhaustive, policy, search, simulate, value
 from mpc_jax.mpc import MPCSetup
 from train.train import load_for_planner
@@ -45,23 +51,63 @@ def cases(config: search.PlannerConfig, parallel: tuple[int, ...] = (1,)):
                       ("e AP", config, "ap")]
 
 
+def _optimality_setup(setup: MPCSetup) -> MPCSetup:
+    """The MPC of the exhaustive check: horizon 0.24 s (six MPC steps, three tree steps)."""
+    return dataclasses.replace(setup, mpc=dataclasses.replace(setup.mpc, horizon=6))
+
+
+def _optimality_config(k: int) -> search.PlannerConfig:
+    return search.PlannerConfig(horizon=0.24, rollouts=120, parallel_expansions=k,
+                                capacity=1024)
+
+
 def optimality(setup: MPCSetup, parallel: tuple[int, ...], count: int = 20) -> list[dict]:
     """The exhaustive-enumeration check of the tests (depth 3, M = 120, 20 seeded roots) for
     each K of parallel expansions."""
-    small = dataclasses.replace(setup, mpc=dataclasses.replace(setup.mpc, horizon=6))
+    small = _optimality_setup(setup)
     rng = np.random.default_rng(0)
     roots = [exhaustive.random_root(rng, small) for _ in range(count)]
     rows = []
     for k in parallel:
-        config = search.PlannerConfig(horizon=0.24, rollouts=120, parallel_expansions=k,
-                                      capacity=1024)
-        row = {"parallel_expansions": k, **exhaustive.optimality(roots, config, small)}
+        row = {"parallel_expansions": k,
+               **exhaustive.optimality(roots, _optimality_config(k), small)}
         rows.append(row)
         print(f"optimality K={k}: {row['good']}/{row['roots']} good (within 5 %: "
               f"{row['within_5_percent']}, best 5 %: {row['in_best_5_percent']}), cost/optimum "
               f"median {row['cost_over_optimum_median']:.3f} max "
               f"{row['cost_over_optimum_max']:.2f}", flush=True)
     return rows
+
+
+def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str, ...],
+                 parallel: tuple[int, ...], networks: dict, with_optimality: bool) -> list:
+    """The long compiles of :func:`run` as jobs of ``bench_qp.compile_in_parallel``: for each
+    case of ``which`` (but the AP's) its ``plan`` and the budgeted search's loop with each of
+    its evaluators (which the step breakdown runs too), and the exhaustive check's plans. The
+    roots of a setup share their shapes, so the walking root stands for both."""
+    problem, timers = walking_root(setup)
+    root = search.Root(problem, timers)
+    key = jax.random.key(0)
+    counter = jax.ShapeDtypeStruct((), jnp.int32)             # max_steps and the ticket
+    jobs = []
+    for name, case_config, kind in cases(config, parallel):
+        if name[0] not in which or kind == "ap":
+            continue
+        value_fn, params = networks[kind] if kind == "vf" else (None, None)
+        evaluator = evaluators.for_planner(case_config, setup, value_fn)
+        late = evaluators.late_for_planner(case_config, value_fn)
+        jobs.append((search.plan, (key, root, params),
+                     {"config": case_config, "setup": setup, "evaluator": evaluator}))
+        state = jax.eval_shape(functools.partial(search._start, config=case_config), key, root)
+        for phase in (evaluator,) if late is None else (evaluator, late):
+            jobs.append((search._search_jit, (state, root, params, counter, counter),
+                         {"config": case_config, "evaluator": phase}))
+    if with_optimality:
+        small = _optimality_setup(setup)
+        small_root = exhaustive.random_root(np.random.default_rng(0), small)
+        jobs += [(search.plan, (key, small_root), {"config": _optimality_config(k),
+                                                   "setup": small}) for k in parallel]
+    return jobs
 
 
 def _value_seconds(value_fn, params, features: int, repeats: int) -> float:
@@ -141,10 +187,13 @@ def step_breakdown(config: search.PlannerConfig, setup: MPCSetup, root: search.R
     solver = dataclasses.asdict(dataclasses.replace(setup.solver,
                                                     max_iter=config.rollout_max_iter))
     solve = jit_solve(solver)
+    inputs = {size: (completions[jnp.arange(size) % completions.shape[0]],
+                     jnp.ones(size, jnp.float32)) for size in sorted(set(sizes) - {0})}
+    compile_all([job for rows, weights in inputs.values()
+                 for job in ((build, (rows, weights)),
+                             (solve, (jax.eval_shape(build, rows, weights),)))])
     per_size = {}
-    for size in sorted(set(sizes) - {0}):
-        rows = completions[jnp.arange(size) % completions.shape[0]]
-        weights = jnp.ones(size, jnp.float32)
+    for size, (rows, weights) in inputs.items():
         per_size[size] = {"steps": sizes.count(size),
                           "build_ms": 1e3 * median_time(build, rows, weights, repeats=repeats),
                           "solve_ms": 1e3 * median_time(solve, build(rows, weights),
@@ -245,9 +294,11 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
         roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
         with_optimality: bool = False, value_checkpoint: str = VALUE_FUNCTION,
-        policy_checkpoint: str | None = None, breakdown: bool = False) -> dict:
+        policy_checkpoint: str | None = None, breakdown: bool = False,
+        compile_first: bool = False) -> dict:
     """Benchmarks the cases ``which`` (letters of :func:`cases`) from ``roots``; 'e' (AP) needs
-    ``policy_checkpoint``; ``breakdown``: where a step's time goes, for the vanilla cases.
+    ``policy_checkpoint``; ``breakdown``: where a step's time goes, for the vanilla cases;
+    ``compile_first``: the cases' long compiles first, in parallel (see the module doc).
     Returns the report (also printed as a table)."""
     setup = MPCSetup() if setup is None else setup
     config = search.PlannerConfig() if config is None else config
@@ -264,6 +315,11 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
               "policy_checkpoint": policy_checkpoint, "cases": []}
     print(f"device {report['device']}; tree dt {config.tree_dt} s, horizon {config.horizon} s, "
           f"c = {config.exploration}, budget {1e3 * budget:.0f} ms")
+    if compile_first:
+        jobs = compile_jobs(config, setup, which, parallel, networks, with_optimality)
+        print(f"compiling {len(jobs)} planner programs in parallel …", flush=True)
+        report["compile_first_s"] = compile_all(jobs)
+        print(f"compiled in {report['compile_first_s']:.1f} s", flush=True)
     print(f"{'case':<20} {'root':<8} {'median ms':>9} {'p95 ms':>8} {'exp':>5} {'nodes':>6} "
           f"{'QPs':>7} {'conv':>5} {'compile s':>9} {'QP/exp':>7} {'VF ms':>6} "
           f"{'VF µs/node':>10} {'budget: ms p95':>14} {'conv':>5} {'exp':>4} {'QP nodes':>8}")
@@ -301,7 +357,8 @@ def main(args) -> None:
                  config=planner_config(args.set), which=tuple(args.cases), roots=tuple(args.roots),
                  parallel=tuple(args.parallel), with_optimality=args.optimality,
                  value_checkpoint=args.checkpoint or VALUE_FUNCTION,
-                 policy_checkpoint=args.policy, breakdown=args.breakdown)
+                 policy_checkpoint=args.policy, breakdown=args.breakdown,
+                 compile_first=jax.devices()[0].platform == "gpu")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

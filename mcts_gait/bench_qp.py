@@ -88,23 +88,25 @@ def _jit_solve(settings: tuple):
 
 
 def compile_in_parallel(jobs) -> list[tuple[object, float]]:
-    """Compiles ``jobs``, a sequence of (jitted function, argument tuple), in threads: XLA
-    compiles outside the GIL, one thread a core, and a GPU's host takes up to a minute for one
-    solve. Arguments may be arrays or ``jax.ShapeDtypeStruct``; a later call of the function
-    with arguments of those shapes uses the program compiled here, and a job that repeats an
-    earlier one (the same function, argument shapes and dtypes) is compiled once. Returns one
-    (compiled program or the exception that stopped it, seconds) a job, in order."""
+    """Compiles ``jobs``, a sequence of (jitted function, argument tuple) or (jitted function,
+    argument tuple, static keyword arguments), in threads: XLA compiles outside the GIL, one
+    thread a core, and a GPU's host takes up to a minute for one solve. Arguments may be
+    arrays or ``jax.ShapeDtypeStruct``; a later call of the function with arguments of those
+    shapes (and equal static keywords) uses the program compiled here, and a job that repeats
+    an earlier one (the same function, argument shapes and dtypes, static keywords) is
+    compiled once. Returns one (compiled program or the exception that stopped it, seconds) a
+    job, in order."""
     def signature(job):
-        fn, args = job
+        fn, args, *static = job
         leaves, tree = jax.tree.flatten(args)
         return id(fn), tree, tuple((np.shape(a), str(getattr(a, "dtype", type(a))))
-                                   for a in leaves)
+                                   for a in leaves), tuple(sorted((static or [{}])[0].items()))
 
     def one(job):
-        fn, args = job
+        fn, args, *static = job
         start = time.perf_counter()
         try:
-            return fn.lower(*args).compile(), time.perf_counter() - start
+            return fn.lower(*args, **(static or [{}])[0]).compile(), time.perf_counter() - start
         except Exception as error:      # noqa: BLE001 - e.g. a precision the device lacks
             return error, time.perf_counter() - start
 

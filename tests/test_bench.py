@@ -1,5 +1,6 @@
 """The benchmarks' helpers: programs compiled in parallel are the ones the timed calls run."""
 
+import functools
 import logging
 
 import jax
@@ -33,6 +34,19 @@ def test_programs_compiled_in_parallel_serve_the_later_calls(caplog):
     assert _compiles(caplog, shift, a, a) == []
     assert _compiles(caplog, square, jnp.ones((5, 2))) == []
     assert _compiles(caplog, square, jnp.ones((6, 2)))  # not compiled before: it compiles
+
+
+def test_jobs_with_static_keywords_compile_the_program_of_those_keywords(caplog):
+    scale = jax.jit(lambda x, *, factor: factor * x, static_argnames=("factor",))
+    a = jnp.arange(3.0)
+    results = bench_qp.compile_in_parallel([(scale, (a,), {"factor": 2.0}),
+                                            (scale, (a,), {"factor": 3.0}),
+                                            (scale, (a,), {"factor": 2.0})])
+    assert results[0][0] is results[2][0] and results[0][0] is not results[1][0]
+    np.testing.assert_allclose(results[1][0](a), 3.0 * np.arange(3.0))
+    assert _compiles(caplog, functools.partial(scale, factor=2.0), a) == []
+    assert _compiles(caplog, functools.partial(scale, factor=3.0), a) == []
+    assert _compiles(caplog, functools.partial(scale, factor=4.0), a)   # not compiled before
 
 
 def test_a_job_that_does_not_compile_is_returned_as_its_error():
@@ -72,3 +86,25 @@ def test_robots_that_do_not_split_over_the_devices_are_refused():
     with pytest.raises(ValueError, match="3 robots do not split over 2 devices"):
         robot_sharding(3, [device, device])
     assert robot_sharding(3).mesh.size == len(jax.devices())
+
+
+def test_the_planner_programs_compiled_first_serve_the_benchmarks_calls(caplog):
+    from mcts_gait import bench_planner
+    from mcts_jax import search
+    from mpc_jax.mpc import MPCSetup
+    setup = MPCSetup()
+    config = search.PlannerConfig(rollouts=5, child_buckets=(16,), rollout_buckets=(16,),
+                                  max_expansions=2)
+    jobs = bench_planner.compile_jobs(config, setup, ("b",), (1,), {}, with_optimality=False)
+    assert [job[0] for job in jobs] == [search.plan, search._search_jit]
+    bench_qp.compile_all(jobs)
+    problem, timers = bench_qp.walking_root(setup, bench_planner.PUSH_VELOCITY)
+    caplog.clear()
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        row = bench_planner.run_case("b M=5", config, None, setup, search.Root(problem, timers),
+                                     repeats=1, budget=10.0)
+    compiled = {r.getMessage().split()[1] for r in caplog.records
+                if r.getMessage().startswith("Compiling")}
+    assert row["expansions_median"] >= 1
+    assert "jit(_start)" in compiled                   # small programs still compile here
+    assert not compiled & {"jit(plan)", "jit(_search)"}, compiled
