@@ -97,7 +97,9 @@ class Settings:
       tail_fraction: once at most this fraction of a batch still runs, those problems carry on
         as a batch of their own, and so on while a tail holds at least ``MIN_TAIL`` problems
         (0 switches this off; the results do not depend on it beyond the shared ρ adaptation,
-        which then follows the remaining problems).
+        which then follows the remaining problems). Halves (0.5) pay at large batches on a
+        GPU (+15 % QP/s at 122,880 QPs on an H200) but compile each level once more; the
+        default suits the planner's rollout solves, which stop after 50 iterations.
       unroll: unroll the iterations between checks (fewer loop launches on a GPU).
       matmul_precision: precision of the matrix products: 'highest' (full float32), 'default'
         (on a GPU, TF32 tensor cores: about 1e-3 relative error per product), 'high', or the
