@@ -12,11 +12,15 @@ with each tensor-core matmul algorithm) and one expansion's rollouts cold and wa
 the parent. ``--kernel`` adds the iteration kernel (``admm.Settings.iteration_kernel``): its
 tuning choices timed against XLA's iterations on one chunk, and the two breakdowns with it; its
 programs take one to three minutes each to compile on a GPU's host, so it is not part of the
-default run. The QP benchmarks' programs, and the generation benchmark's, are compiled in
-parallel threads before they are timed. Each JSON is written as soon as its part ends, with
-the seconds each part took, so a call cut short keeps what finished. Arguments left out take
-the platform's :data:`DEFAULTS` (fewer on a GPU: what fits one call), which the CLI fills in
-before it checks them.
+default run. On a GPU the long compiles of every part (the QP benchmark's builds and solves,
+each planner case's search programs, the generation's round and parts) run first, in one pass
+of parallel threads (``compile`` in ``seconds_per_part``): one planner takes a minute or more
+to compile on the host, and case after case they did not fit one call. Elsewhere each part
+compiles its own programs, the QP and generation benchmarks in parallel threads. A part's own
+compile figures (``compile_s``) are then what its first calls still cost. Each JSON is
+written as soon as its part ends, with the seconds each part took, so a call cut short keeps
+what finished. Arguments left out take the platform's :data:`DEFAULTS` (fewer on a GPU: what
+fits one call), which the CLI fills in before it checks them.
 """
 
 from __future__ import annotations
@@ -66,6 +70,23 @@ def _write(out: str, name: str, report: dict) -> str:
     return path
 
 
+def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config,
+                       generation: bench_generate.Programs | None) -> float:
+    """The long compiles of every part in one pass of parallel threads, before anything is
+    timed (on a GPU's host one program takes up to minutes, and one pass a part left most
+    cores idle): the QP benchmark's builds and solves, each planner case's search programs
+    and the exhaustive check's, the generation's round and parts. Returns the wall seconds."""
+    jobs = (bench_qp.run_jobs(tuple(args.batch), args.exact_count, setup)
+            + bench_planner.compile_jobs(
+                planner_config, setup, tuple(args.cases), tuple(args.parallel),
+                bench_planner.networks_for(tuple(args.cases), planner_config,
+                                           policy_checkpoint=args.policy),
+                with_optimality=True)
+            + (generation.jobs() if generation else []))
+    print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
+    return bench_qp.compile_all(jobs)
+
+
 def main(args) -> None:
     """Runs every part; ``args`` as :func:`with_defaults` gives them."""
     gpu = jax.devices()[0].platform == "gpu"
@@ -84,6 +105,11 @@ def main(args) -> None:
         print(f"[{name}: {summary['seconds_per_part'][name]:.0f} s]", flush=True)
         return result
 
+    robots = args.generate_robots
+    generation = (bench_generate.programs(load_generate_config(), robots) if robots
+                  else None)
+    if gpu:
+        part("compile", lambda: compile_every_part(args, setup, planner_config, generation))
     print("== QP solver ==", flush=True)
     qp = part("qp", lambda: bench_qp.run(batch_sizes=batches, repeats=args.repeats, setup=setup,
                                          osqp_count=args.osqp_count,
@@ -103,7 +129,7 @@ def main(args) -> None:
     planner = part("planner", lambda: bench_planner.run(
         repeats=args.planner_repeats, budget=args.budget, setup=setup, config=planner_config,
         which=tuple(args.cases), parallel=tuple(args.parallel), with_optimality=True,
-        policy_checkpoint=args.policy, breakdown=True, compile_first=gpu))
+        policy_checkpoint=args.policy, breakdown=True))
     _write(args.out, "planner", planner)
     summary["planner"] = [{k: row[k] for k in ("case", "root", "plan_ms_median", "plan_ms_p95",
                                                "expansions_median", "converged_fraction",
@@ -111,12 +137,11 @@ def main(args) -> None:
                           for row in planner["cases"]]
     summary["optimality"] = planner["optimality"]
     _write(args.out, "summary", summary)
-    robots = args.generate_robots
-    if robots:
+    if generation:
         print(f"== dataset generation on MJX ({robots} robots, the shipped generate config) ==",
               flush=True)
         generation = part("generate", lambda: bench_generate.measure(
-            load_generate_config(), robots, args.generate_rounds))
+            generation, args.generate_rounds))
         bench_generate.print_header()
         bench_generate.print_row(generation)
         _write(args.out, "generate", generation)

@@ -17,6 +17,8 @@ import json
 import resource
 import statistics
 import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,18 +49,35 @@ def _timed(function, state, repeats):
     return statistics.median(seconds)
 
 
-def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
-    """The figures of one robot count (see the module doc)."""
+class Programs(NamedTuple):
+    """One robot count's batch simulation, its first state and the programs :func:`measure`
+    times: the sharded planning round, and the planner, the controller + physics loop and
+    the bare physics of a round, each alone."""
+    config: GenerateConfig
+    robots: int
+    rss_before_mb: float      # the host's resident memory before the simulation was made
+    state: Any
+    round_function: Callable
+    plan: Callable
+    physics: Callable
+    bare: Callable
+
+    def jobs(self) -> list:
+        """The four programs as jobs of ``bench_qp.compile_in_parallel``."""
+        return [(function, (self.state,))
+                for function in (self.round_function, self.plan, self.physics, self.bare)]
+
+
+def programs(config: GenerateConfig, robots: int) -> Programs:
+    """The simulation of ``robots`` robots of ``config`` (settling for one round only) and
+    the programs of :func:`measure`, not yet compiled."""
+    rss_before = _rss_mb()
     round_time = config.episode.plan_every * config.episode.timestep
     config = dataclasses.replace(config, episode=dataclasses.replace(
         config.episode, settle_time=round_time))
-    rss_before = _rss_mb()
     simulation = mjx_loop.BatchSimulation(robots, config.batch())
     sharding = robot_sharding(robots)
     state = jax.device_put(simulation.init(jax.random.key(0)), sharding)
-    round_function = sharded_round(simulation, sharding)
-    plan = jax.jit(jax.vmap(simulation._plan))
-    physics = jax.jit(jax.vmap(simulation._physics))
 
     def bare_physics(state):
         def one(robot):
@@ -69,21 +88,30 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
             return jax.lax.scan(step, robot.data, None, length=config.episode.plan_every)[0]
         return jax.vmap(one)(state)
 
-    bare = jax.jit(bare_physics)
+    return Programs(config, robots, rss_before, state, sharded_round(simulation, sharding),
+                    jax.jit(jax.vmap(simulation._plan)), jax.jit(jax.vmap(simulation._physics)),
+                    jax.jit(bare_physics))
+
+
+def measure(prepared: Programs, rounds: int) -> dict:
+    """The figures of one robot count (see the module doc), from its :func:`programs` (which
+    may have been compiled before)."""
     # The round and the three parts timed alone compile together, in parallel threads (the
     # planner alone takes minutes); compile_s is that pass.
     start = time.perf_counter()
-    compile_all([(function, (state,)) for function in (round_function, plan, physics, bare)])
+    compile_all(prepared.jobs())
     compile_seconds = time.perf_counter() - start
-    state, record = round_function(state)                    # robots settle
+    state, record = prepared.round_function(prepared.state)     # robots settle
     jax.block_until_ready(record)
     seconds, trees = [], []
     for _ in range(rounds):
         start = time.perf_counter()
-        state, record = round_function(state)
+        state, record = prepared.round_function(state)
         planned = int(jnp.sum(jax.block_until_ready(record.planned)))
         seconds.append(time.perf_counter() - start)
         trees.append(planned)
+    plan, physics, bare = prepared.plan, prepared.physics, prepared.bare
+    config, robots = prepared.config, prepared.robots
     repeats = max(1, min(rounds, 3))
     planner_s = _timed(plan, state, repeats)
     loop_s = _timed(physics, state, repeats)
@@ -91,7 +119,7 @@ def measure(config: GenerateConfig, robots: int, rounds: int) -> dict:
     median = statistics.median(seconds)
     trees_per_round = statistics.median(trees)
     peak = _peak_device_mb()
-    memory = (peak if peak is not None else _rss_mb() - rss_before) / robots
+    memory = (peak if peak is not None else _rss_mb() - prepared.rss_before_mb) / robots
     result = {
         "robots": robots, "compile_s": round(compile_seconds, 1), "round_s": median,
         "trees_per_round": trees_per_round,
@@ -133,7 +161,7 @@ def main(args, config: GenerateConfig) -> int:
         if robots % len(devices):
             print(f"{robots:>7} skipped: not a multiple of {len(devices)} devices", flush=True)
             continue
-        r = measure(config, robots, args.rounds)
+        r = measure(programs(config, robots), args.rounds)
         results.append(r)
         print_row(r)
         if args.json:

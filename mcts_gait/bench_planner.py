@@ -290,6 +290,19 @@ def run_case(name: str, config: search.PlannerConfig, kind: str | None, setup: M
     return row
 
 
+def networks_for(which: tuple[str, ...], config: search.PlannerConfig,
+                 value_checkpoint: str = VALUE_FUNCTION,
+                 policy_checkpoint: str | None = None) -> dict:
+    """The (function, params) of the networks the cases ``which`` need: 'vf' for c and d,
+    'ap' for e."""
+    networks = {}
+    if {"c", "d"} & set(which):
+        networks["vf"] = load_for_planner(value_checkpoint, "vf", config.depth)
+    if "e" in which:
+        networks["ap"] = load_for_planner(policy_checkpoint, "ap", config.depth)
+    return networks
+
+
 def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
         config: search.PlannerConfig | None = None, which: tuple[str, ...] = ("a", "b", "c"),
         roots: tuple[str, ...] = ("walking", "pushed"), parallel: tuple[int, ...] = (1,),
@@ -304,11 +317,7 @@ def run(repeats: int = 10, budget: float = 0.08, setup: MPCSetup | None = None,
     config = search.PlannerConfig() if config is None else config
     if "e" in which and policy_checkpoint is None:
         raise ValueError("case e (the action policy) needs --policy CHECKPOINT")
-    networks = {}
-    if {"c", "d"} & set(which):
-        networks["vf"] = load_for_planner(value_checkpoint, "vf", config.depth)
-    if "e" in which:
-        networks["ap"] = load_for_planner(policy_checkpoint, "ap", config.depth)
+    networks = networks_for(which, config, value_checkpoint, policy_checkpoint)
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__,
               "planner": dataclasses.asdict(config), "value_checkpoint": value_checkpoint,

@@ -75,6 +75,13 @@ def jit_build(setup: MPCSetup):
     return jax.jit(lambda p, s: condensed.build_shared_qps(p, s, setup.robot, setup.mpc))
 
 
+@functools.cache
+def jit_build_exact(setup: MPCSetup):
+    """``condensed.build_exact_qps`` (problem, schedules) → each rollout's own QP, jitted; one
+    function a setup."""
+    return jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))
+
+
 def jit_solve(settings: dict):
     """``admm.solve`` of a :class:`condensed.QP` with ``settings`` (a dict of
     ``admm.Settings``), jitted; one function for equal settings, so that the benchmarks of one
@@ -171,12 +178,22 @@ def _exact_costs(build_exact, solve, problem, schedules, repeats: int):
             median_time(solve, qps, repeats=repeats))
 
 
+def _control_loop_inputs(setup: MPCSetup):
+    problem, timers = walking_root(setup)
+    return problem, rollout_schedules(jax.random.key(1), timers, 1, setup)[0]
+
+
+@functools.cache
+def _control_loop_programs(setup: MPCSetup):
+    """(warm-started, cold) MPC solves of ``setup`` (build + solve, batch 1), jitted."""
+    return (jax.jit(lambda p, s, w: solve_mpc(p, s, setup, w)),
+            jax.jit(lambda p, s: solve_mpc(p, s, setup)))
+
+
 def control_loop_latency(setup: MPCSetup, ticks: int = 60) -> dict:
     """Median latency of one warm-started MPC solve (build + solve, batch 1) at 250 Hz ticks."""
-    problem, timers = walking_root(setup)
-    schedule = rollout_schedules(jax.random.key(1), timers, 1, setup)[0]
-    step = jax.jit(lambda p, s, w: solve_mpc(p, s, setup, w))
-    cold = jax.jit(lambda p, s: solve_mpc(p, s, setup))
+    problem, schedule = _control_loop_inputs(setup)
+    step, cold = _control_loop_programs(setup)
     result = step(problem, schedule, cold(problem, schedule).solution)
     warm_times, cold_times, iterations = [], [], []
     for tick in range(ticks):
@@ -561,25 +578,43 @@ def print_breakdown(row: dict) -> None:
           + (f" ({row['bandwidth_gb_s']:.0f} GB/s)" if row["bandwidth_gb_s"] else ""), flush=True)
 
 
-def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 480,
-        exact_count: int = 480, setup: MPCSetup | None = None, seed: int = 0) -> dict:
-    """Runs the benchmark; returns the figures (also printed)."""
-    setup = MPCSetup() if setup is None else setup
+def _inputs(setup: MPCSetup, batch_sizes, seed: int):
+    """The walking root and each batch size's rollout schedules that :func:`run` times."""
     problem, timers = walking_root(setup)
-    build = jit_build(setup)
-    build_exact = jax.jit(lambda p, s: condensed.build_exact_qps(p, s, setup.robot, setup.mpc))
+    return problem, {batch: rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
+                     for batch in batch_sizes}
+
+
+def run_jobs(batch_sizes, exact_count: int, setup: MPCSetup, seed: int = 0) -> list:
+    """:func:`run`'s programs as jobs of :func:`compile_in_parallel`: each batch size's build
+    and solve, those of its first ``exact_count`` rollouts' own QPs, and the control loop's
+    two MPC solves."""
+    problem, schedules_of = _inputs(setup, batch_sizes, seed)
+    build, build_exact = jit_build(setup), jit_build_exact(setup)
     solve = jit_solve(dataclasses.asdict(setup.solver))
-    schedules_of = {batch: rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
-                    for batch in batch_sizes}
-    jobs = []
+    step, cold = _control_loop_programs(setup)
+    loop_problem, schedule = _control_loop_inputs(setup)
+    jobs = [(cold, (loop_problem, schedule)),
+            (step, (loop_problem, schedule,
+                    jax.eval_shape(cold, loop_problem, schedule).solution))]
     for batch, schedules in schedules_of.items():
         exact = schedules[:min(batch, exact_count)]
         jobs += [(build, (problem, schedules)),
                  (solve, (jax.eval_shape(build, problem, schedules),)),
                  (build_exact, (problem, exact)),
                  (solve, (jax.eval_shape(build_exact, problem, exact),))]
+    return jobs
+
+
+def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 480,
+        exact_count: int = 480, setup: MPCSetup | None = None, seed: int = 0) -> dict:
+    """Runs the benchmark; returns the figures (also printed)."""
+    setup = MPCSetup() if setup is None else setup
+    problem, schedules_of = _inputs(setup, batch_sizes, seed)
+    build, build_exact = jit_build(setup), jit_build_exact(setup)
+    solve = jit_solve(dataclasses.asdict(setup.solver))
     print(f"compiling the builds and solves of {len(batch_sizes)} batch sizes …", flush=True)
-    compile_s = compile_all(jobs)
+    compile_s = compile_all(run_jobs(batch_sizes, exact_count, setup, seed))
     print(f"compiled in {compile_s:.1f} s", flush=True)
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "host": platform.node(),
