@@ -110,6 +110,7 @@ def main(args) -> None:
                   else None)
     if gpu:
         part("compile", lambda: compile_every_part(args, setup, planner_config, generation))
+        _write(args.out, "summary", summary)
     print("== QP solver ==", flush=True)
     qp = part("qp", lambda: bench_qp.run(batch_sizes=batches, repeats=args.repeats, setup=setup,
                                          osqp_count=args.osqp_count,
