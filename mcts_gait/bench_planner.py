@@ -11,10 +11,10 @@ under the control loop's 80 ms budget (hybrid: the value function alone in the b
 half) with the fraction of nodes scored by rollouts there (the paper: 39 % at M = 5).
 
 Each case compiles its programs at its first call (its ``compile_s``), one case after
-another. With ``compile_first`` (on a GPU, where ``bench all`` must fit one short call, and
-one planner takes a minute or more to compile on the host) the long compiles of every case
-(:func:`compile_jobs`) run first, in parallel threads, and ``compile_s`` is then what the first
-call still costs.
+another. With ``compile_first`` (``bench planner`` on a GPU, where one planner takes a minute or
+more to compile on the host) the long compiles of every case (:func:`compile_jobs`) run first,
+in parallel threads, and ``compile_s`` is then what the first call still costs; ``bench all``
+puts the same jobs into its one compile pass of every part.
 """
 
 from __future__ import annotations
