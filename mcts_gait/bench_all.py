@@ -76,7 +76,8 @@ def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config
     timed (on a GPU's host one program takes up to minutes, and one pass a part left most
     cores idle): the QP benchmark's builds and solves, each planner case's search programs
     and the exhaustive check's, the generation's round and parts. Returns the wall seconds."""
-    jobs = (bench_qp.run_jobs(tuple(args.batch), args.exact_count, setup)
+    jobs = (bench_qp.run_jobs(setup, *bench_qp.run_inputs(setup, tuple(args.batch)),
+                              args.exact_count)
             + bench_planner.compile_jobs(
                 planner_config, setup, tuple(args.cases), tuple(args.parallel),
                 bench_planner.networks_for(tuple(args.cases), planner_config,

@@ -578,18 +578,17 @@ def print_breakdown(row: dict) -> None:
           + (f" ({row['bandwidth_gb_s']:.0f} GB/s)" if row["bandwidth_gb_s"] else ""), flush=True)
 
 
-def _inputs(setup: MPCSetup, batch_sizes, seed: int):
-    """The walking root and each batch size's rollout schedules that :func:`run` times."""
+def run_inputs(setup: MPCSetup, batch_sizes, seed: int = 0):
+    """(the walking root's problem, {batch size: rollout schedules}) that :func:`run` times."""
     problem, timers = walking_root(setup)
     return problem, {batch: rollout_schedules(jax.random.key(seed + batch), timers, batch, setup)
                      for batch in batch_sizes}
 
 
-def run_jobs(batch_sizes, exact_count: int, setup: MPCSetup, seed: int = 0) -> list:
-    """:func:`run`'s programs as jobs of :func:`compile_in_parallel`: each batch size's build
-    and solve, those of its first ``exact_count`` rollouts' own QPs, and the control loop's
-    two MPC solves."""
-    problem, schedules_of = _inputs(setup, batch_sizes, seed)
+def run_jobs(setup: MPCSetup, problem, schedules_of: dict, exact_count: int) -> list:
+    """:func:`run`'s programs for its :func:`run_inputs`, as jobs of
+    :func:`compile_in_parallel`: each batch size's build and solve, those of its first
+    ``exact_count`` rollouts' own QPs, and the control loop's two MPC solves."""
     build, build_exact = jit_build(setup), jit_build_exact(setup)
     solve = jit_solve(dataclasses.asdict(setup.solver))
     step, cold = _control_loop_programs(setup)
@@ -610,11 +609,11 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         exact_count: int = 480, setup: MPCSetup | None = None, seed: int = 0) -> dict:
     """Runs the benchmark; returns the figures (also printed)."""
     setup = MPCSetup() if setup is None else setup
-    problem, schedules_of = _inputs(setup, batch_sizes, seed)
+    problem, schedules_of = run_inputs(setup, batch_sizes, seed)
     build, build_exact = jit_build(setup), jit_build_exact(setup)
     solve = jit_solve(dataclasses.asdict(setup.solver))
     print(f"compiling the builds and solves of {len(batch_sizes)} batch sizes …", flush=True)
-    compile_s = compile_all(run_jobs(batch_sizes, exact_count, setup, seed))
+    compile_s = compile_all(run_jobs(setup, problem, schedules_of, exact_count))
     print(f"compiled in {compile_s:.1f} s", flush=True)
     device = jax.devices()[0]
     report = {"device": f"{device.platform}:{device.device_kind}", "host": platform.node(),
