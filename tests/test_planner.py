@@ -302,8 +302,10 @@ def test_config_must_match_the_mpc():
 
 def test_planner_is_near_optimal_against_exhaustive_search():
     """Paper's settings (dt 0.08 s, M = 120) on depth-3 trees: within 5 % of the optimum or in
-    the best 5 % of all feasible sequences on at least 18 of 20 random roots."""
-    config = search.PlannerConfig(horizon=0.24, rollouts=120)
+    the best 5 % of all feasible sequences on at least 18 of 20 random roots. Two rollout
+    buckets below the full 16·M instead of the default seven: fewer solves to compile (20 of
+    20 roots good either way, 2026-12-19)."""
+    config = search.PlannerConfig(horizon=0.24, rollouts=120, rollout_buckets=(64, 256))
     assert optimality(roots(20, seed=0), config, SETUP)["good"] >= 18
 
 
