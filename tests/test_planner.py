@@ -309,6 +309,12 @@ def test_planner_is_near_optimal_against_exhaustive_search():
     assert optimality(roots(20, seed=0), config, SETUP)["good"] >= 18
 
 
+# The full-horizon M = 30 planners below: two rollout buckets below the full 16·M instead of
+# the default five: fewer solves to compile, the same plan costs over the best trot to four
+# digits at every root of these tests (2026-12-19).
+OBJECTIVE_BUCKETS = (64, 192)
+
+
 def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_objective():
     """The root cause of the planner losing to a trot (README, planner quality): the greedy
     mean-cost path pays for the random-completion bias; the cheapest scored sequence does not.
@@ -317,7 +323,8 @@ def test_best_rollout_plan_is_no_worse_than_the_best_trot_under_the_planner_obje
     seeds)."""
     from mcts_gait import bench_objective
     setup = MPCSetup()
-    config = search.PlannerConfig(rollouts=30, final_plan="best_rollout")
+    config = search.PlannerConfig(rollouts=30, final_plan="best_rollout",
+                                  rollout_buckets=OBJECTIVE_BUCKETS)
     for seed, (name, root) in enumerate(bench_objective.roots(setup)[:3]):
         if seed == 0:
             continue                                                 # walking 0.12, 0.20
@@ -339,7 +346,7 @@ def test_the_rollout_policy_lets_the_search_find_the_trot_from_steady_walking_ro
     records = dict(np.load(os.path.join(os.path.dirname(__file__), "data",
                                         "steady_walk_roots.npz")))
     logged = bench_objective.roots_from_records(records, setup)
-    config = search.PlannerConfig(rollouts=30)
+    config = search.PlannerConfig(rollouts=30, rollout_buckets=OBJECTIVE_BUCKETS)
     assert config.rollout_max_swing_legs == 2
     for seed, (name, root) in enumerate(logged):
         row = bench_objective.compare(root, config, setup, seed)
