@@ -142,12 +142,12 @@ def main(args) -> None:
     if generation:
         print(f"== dataset generation on MJX ({robots} robots, the shipped generate config) ==",
               flush=True)
-        generation = part("generate", lambda: bench_generate.measure(
+        generated = part("generate", lambda: bench_generate.measure(
             generation, args.generate_rounds))
         bench_generate.print_header()
-        bench_generate.print_row(generation)
-        _write(args.out, "generate", generation)
-        summary["generate"] = {k: generation[k] for k in (
+        bench_generate.print_row(generated)
+        _write(args.out, "generate", generated)
+        summary["generate"] = {k: generated[k] for k in (
             "robots", "compile_s", "trees_per_minute", "minutes_for_paper_dataset")}
         _write(args.out, "summary", summary)
     print("== QP solver: numerics ==", flush=True)
@@ -179,10 +179,12 @@ def main(args) -> None:
           + (f"; batch 1920 {at_1920['qps_per_s']:,.0f} QP/s ({at_1920['ratio']:.1f}x OSQP)"
              if at_1920 else ""))
     if "generate" in summary:
-        row = summary["generate"]
+        row, first_pass = summary["generate"], summary["seconds_per_part"].get("compile")
+        compiled = (f"compiled in the first pass ({first_pass:.0f} s for every part)"
+                    if first_pass is not None else f"compiled in {row['compile_s']:.0f} s")
         print(f"generate: {row['robots']} robots, {row['trees_per_minute']:,.0f} trees/min "
               f"(the paper's 26,563 trees in {row['minutes_for_paper_dataset']:,.0f} min), "
-              f"compiled in {row['compile_s']:.0f} s")
+              f"{compiled}")
     for row in summary["planner"]:
         print(f"planner {row['case']:<20} {row['root']:<8} median {row['plan_ms_median']:7.1f} "
               f"ms, p95 {row['plan_ms_p95']:7.1f} ms, converged "
