@@ -27,6 +27,20 @@ BEFORE = dataclasses.replace(CONFIG, rollout_max_swing_legs=4,
 # … and its solver: ρ adapted every 20 iterations (the MPC's setting until 2026-12-13).
 REFERENCE_SETUP = dataclasses.replace(SETUP, solver=dataclasses.replace(SETUP.solver,
                                                                         adaptive_rho_interval=20))
+# The evaluators and the solves the tests check them against, each compiled as one program:
+# called eagerly, their loops and operations compile one by one (2-3x the time of one compile).
+rollout_costs = jax.jit(simulate.rollout_costs, static_argnames=(
+    "setup", "tree_dt", "swing_weight", "reference_swing_time", "solver", "shared"))
+distinct = jax.jit(simulate.distinct)
+complete = jax.jit(simulate.complete, static_argnames=("rollouts", "tree_dt", "rules",
+                                                       "max_swing_legs"))
+
+
+def scores_of(evaluator, *args):
+    """``evaluator(*args)`` as one compiled program."""
+    return jax.jit(evaluator)(*args)
+
+
 CASES = {
     "rollouts": (dataclasses.replace(BEFORE, rollouts=6), None, None),
     "parallel": (dataclasses.replace(BEFORE, rollouts=6, parallel_expansions=2, capacity=80),
@@ -80,7 +94,8 @@ def _sequences():
 def test_rollouts_score_each_node_by_its_own_completions():
     root, sequences, mask = _sequences()
     config = dataclasses.replace(CONFIG, rollouts=5, rollout_statistic="mean")
-    scores = evaluators.Rollouts(config, SETUP)(None, jax.random.key(2), root, sequences, mask)
+    scores = scores_of(evaluators.Rollouts(config, SETUP), None, jax.random.key(2), root,
+                       sequences, mask)
     assert np.all(np.isinf(np.asarray(scores.cost)[~np.asarray(mask)]))
     completion = np.asarray(scores.completion)
     for k in range(4):
@@ -88,9 +103,9 @@ def test_rollouts_score_each_node_by_its_own_completions():
         # rollout cost of that sequence (exact QP: the shared-P model is of this batch, so the
         # check allows the shared-model error).
         np.testing.assert_array_equal(completion[k, :2], np.asarray(sequences)[k, :2])
-        alone = simulate.rollout_costs(root.problem, root.timers, jnp.asarray(completion[k:k + 1]),
-                                       jnp.ones(1), SETUP, config.tree_dt, config.swing_weight,
-                                       config.reference_swing_time)
+        alone = rollout_costs(root.problem, root.timers, jnp.asarray(completion[k:k + 1]),
+                              jnp.ones(1), SETUP, config.tree_dt, config.swing_weight,
+                              config.reference_swing_time)
         np.testing.assert_allclose(float(scores.completion_cost[k]), float(alone.total[0]),
                                    rtol=0.25)
         assert float(scores.completion_cost[k]) <= float(scores.cost[k]) + 1e-4
@@ -99,16 +114,16 @@ def test_rollouts_score_each_node_by_its_own_completions():
 
 def test_distinct_finds_each_valid_sequence_once_with_its_count():
     """Against numpy's unique rows, ids in lexicographic order: horizons up to 16 (the rows'
-    sort keys pack seven columns each) and all 16 contact indices."""
+    sort keys pack seven columns each: 7, 8 and 14 are the keys' edges) and all 16 contact
+    indices. 60 rows a call, of which a random number take part (one compile a horizon)."""
     rng = np.random.default_rng(0)
-    for trial in range(16):
-        rows, horizon = int(rng.integers(1, 60)), int(rng.integers(1, 17))
+    for trial in range(15):
+        horizon, used = (1, 7, 8, 14, 16)[trial % 5], int(rng.integers(1, 60))
         high = 3 if trial % 2 else contact.NUM_CONTACTS
-        sequences = rng.integers(0, high, (rows, horizon)).astype(np.int32)
-        sequences[rng.integers(0, rows, rows // 2)] = sequences[0]       # repeats
-        valid = rng.random(rows) < 0.7
-        found = jax.tree.map(np.asarray, simulate.distinct(jnp.asarray(sequences),
-                                                           jnp.asarray(valid)))
+        sequences = rng.integers(0, high, (60, horizon)).astype(np.int32)
+        sequences[rng.integers(0, used, used // 2)] = sequences[0]       # repeats
+        valid = (rng.random(60) < 0.7) & (np.arange(60) < used)
+        found = jax.tree.map(np.asarray, distinct(jnp.asarray(sequences), jnp.asarray(valid)))
         expected, counts = np.unique(sequences[valid], axis=0, return_counts=True)
         count = int(found.count)
         assert count == len(expected)
@@ -132,17 +147,16 @@ def test_rollouts_solve_each_distinct_completion_once_and_score_as_all_of_them()
     setup = dataclasses.replace(SETUP, solver=dataclasses.replace(SETUP.solver, eps_abs=1e-5,
                                                                   eps_rel=1e-5))
     key = jax.random.key(2)
-    scores = evaluators.Rollouts(config, setup)(None, key, root, sequences, mask)
+    scores = scores_of(evaluators.Rollouts(config, setup), None, key, root, sequences, mask)
     live = sequences[:4]                            # the packed real nodes (a bucket of 4)
     depths = evaluators.node_depths(live)
     states = jax.vmap(lambda s: evaluators.node_state(root.timers, s, config.tree_dt))(live)
-    every = simulate.complete(key, live, depths - 1, live[:, 1], states, config.rollouts,
-                              config.tree_dt, config.timing, config.rollout_max_swing_legs)
+    every = complete(key, live, depths - 1, live[:, 1], states, config.rollouts,
+                     config.tree_dt, config.timing, config.rollout_max_swing_legs)
     rows = every.reshape(-1, config.depth)
-    each = simulate.rollout_costs(root.problem, root.timers, rows, jnp.ones(rows.shape[0]),
-                                  setup, config.tree_dt, config.swing_weight,
-                                  config.reference_swing_time,
-                                  dataclasses.replace(setup.solver, max_iter=4000))
+    each = rollout_costs(root.problem, root.timers, rows, jnp.ones(rows.shape[0]), setup,
+                         config.tree_dt, config.swing_weight, config.reference_swing_time,
+                         dataclasses.replace(setup.solver, max_iter=4000))
     totals = np.asarray(each.total).reshape(4, config.rollouts)
     np.testing.assert_allclose(np.asarray(scores.cost)[:4], totals.mean(1), rtol=1e-3)
     np.testing.assert_allclose(np.asarray(scores.completion_cost)[:4], totals.min(1), rtol=1e-3)
@@ -160,9 +174,10 @@ def test_exact_rollouts_cost_what_osqp_gives_each_completions_own_qp():
                                  rollout_model="exact")
     setup = dataclasses.replace(SETUP, solver=dataclasses.replace(SETUP.solver, eps_abs=1e-6,
                                                                   eps_rel=1e-6))
-    scores = evaluators.Rollouts(config, setup)(None, jax.random.key(2), root, sequences, mask)
-    shared = evaluators.Rollouts(dataclasses.replace(config, rollout_model="shared"), setup)(
-        None, jax.random.key(2), root, sequences, mask)
+    scores = scores_of(evaluators.Rollouts(config, setup), None, jax.random.key(2), root,
+                       sequences, mask)
+    shared = scores_of(evaluators.Rollouts(dataclasses.replace(config, rollout_model="shared"),
+                                           setup), None, jax.random.key(2), root, sequences, mask)
     completions = np.asarray(scores.completion)[:4]
     np.testing.assert_array_equal(completions, np.asarray(shared.completion)[:4])
     schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[completions], config.tree_dt,
@@ -184,12 +199,12 @@ def test_exact_rollouts_cost_what_osqp_gives_each_completions_own_qp():
 
 def test_value_only_and_hybrid_mix_are_the_analytic_ones():
     root, sequences, mask = _sequences()
-    config = dataclasses.replace(CONFIG, rollouts=5, value_mix=0.6)
+    config = dataclasses.replace(CONFIG, rollouts=5, rollout_statistic="mean", value_mix=0.6)
     key, params = jax.random.key(2), jnp.float32(3.0)
-    alone = evaluators.ValueOnly(swing_count)(params, key, root, sequences, mask)
-    rolled = evaluators.Rollouts(config, SETUP)(None, key, root, sequences, mask)
-    hybrid = evaluators.for_planner(config, SETUP, swing_count)(params, key, root, sequences,
-                                                                mask)
+    alone = scores_of(evaluators.ValueOnly(swing_count), params, key, root, sequences, mask)
+    rolled = scores_of(evaluators.Rollouts(config, SETUP), None, key, root, sequences, mask)
+    hybrid = scores_of(evaluators.for_planner(config, SETUP, swing_count), params, key, root,
+                       sequences, mask)
     live = np.asarray(mask)
     swings = [sum(int((~contact.CONTACTS[k]).sum()) for k in row if k >= 0)
               for row in np.asarray(sequences)]
