@@ -194,6 +194,10 @@ def _parser() -> argparse.ArgumentParser:
                             "GPU, 0 = left out, on a CPU)")
     every.add_argument("--generate-rounds", type=_positive_int, default=2,
                        help="timed planning rounds of the generation benchmark (default: 2)")
+    every.add_argument("--numerics", action=argparse.BooleanOptionalAction,
+                       help="also the QP solver's numerics: float32 against float64, the warm "
+                            "start, on a GPU the matmul precisions (default: on a CPU only; "
+                            "three minutes more on a GPU)")
     every.add_argument("--kernel", action="store_true",
                        help="also the iteration kernel (GPU only): its tuning choices against "
                             "XLA's iterations and the breakdowns with it (each kernel takes "
