@@ -17,10 +17,11 @@ from mpc_jax.mpc import MPCSetup
 
 SETUP = MPCSetup(mpc=MPCConfig(horizon=6))                  # 0.24 s: tree depth 3 at 0.08 s
 # T_sw_r 0.32 s: the setting the evaluators' reference trees (tests/data) were recorded with.
-# One rollout bucket below the full 16·M: fewer solves to compile (the ladder is the speed of
-# the CPU planner, not what these tests check).
+# No rollout bucket below the full 16·M: one solve to compile instead of one a bucket, a third
+# of a planner's compile time (the ladder is the speed of the CPU planner, not what these tests
+# check; the evaluators' tests run the buckets).
 CONFIG = search.PlannerConfig(horizon=0.24, rollouts=8, capacity=40, max_expansions=100,
-                              reference_swing_time=0.32, rollout_buckets=(32,))
+                              reference_swing_time=0.32, rollout_buckets=())
 
 
 def roots(count, seed=0):
