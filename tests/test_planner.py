@@ -112,7 +112,7 @@ def test_tree_never_writes_past_its_capacity():
 
 
 def test_same_key_same_plan_and_batched_equals_per_root():
-    batch_config = dataclasses.replace(CONFIG, child_buckets=(16,), rollout_buckets=())
+    batch_config = CONFIG                          # its one-root plan is compiled already
     two = roots(2, seed=3)
     keys = jax.random.split(jax.random.key(7), 2)
     first = search.plan(keys[0], two[0], config=batch_config, setup=SETUP)
