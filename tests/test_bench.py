@@ -96,10 +96,11 @@ def test_robots_that_do_not_split_over_the_devices_are_refused():
 def test_the_planner_programs_compiled_first_serve_the_benchmarks_calls(caplog):
     from mcts_gait import bench_planner
     from mcts_jax import search
+    from mpc_jax.condensed import MPCConfig
     from mpc_jax.mpc import MPCSetup
-    setup = MPCSetup()
-    config = search.PlannerConfig(rollouts=5, child_buckets=(16,), rollout_buckets=(16,),
-                                  max_expansions=2)
+    setup = MPCSetup(mpc=MPCConfig(horizon=6))                 # a 0.24 s tree: less to compile
+    config = search.PlannerConfig(horizon=0.24, rollouts=5, child_buckets=(16,),
+                                  rollout_buckets=(16,), max_expansions=2)
     jobs = bench_planner.compile_jobs(config, setup, ("b",), (1,), {}, with_optimality=False)
     assert [job[0] for job in jobs] == [search.plan, search._search_jit]
     bench_qp.compile_all(jobs)
