@@ -23,15 +23,15 @@ import gc  # noqa: E402
 
 import pytest  # noqa: E402
 
-# The files that take longest (worker seconds on a 2-core CPU, 2026-12-19), longest first. With
+# The files that take longest (worker seconds on a 2-core CPU, 2026-12-20), longest first. With
 # ``--no-loadscope-reorder`` (pyproject.toml) xdist hands the files to its workers in collection
 # order, each worker taking the next one as it runs out: longest first, the last files to start
 # are short and the workers end together (xdist's own order, by test count, started the 128 s
 # tour notebook, one test, last). Files not named here follow, in their usual order.
-LONGEST_FIRST = ("tests/test_planner.py", "tests/test_evaluators.py", "tests/test_generate.py",
-                 "tests/test_sim.py", "tests/test_admm.py", "notebooks/tour.ipynb",
-                 "tests/test_train.py", "tests/test_experiments.py", "tests/test_condensed.py",
-                 "tests/test_cli.py", "tests/test_admm_kernel.py")
+LONGEST_FIRST = ("tests/test_planner.py", "tests/test_generate.py", "tests/test_evaluators.py",
+                 "tests/test_sim.py", "notebooks/tour.ipynb", "tests/test_admm.py",
+                 "tests/test_experiments.py", "tests/test_train.py", "tests/test_cli.py",
+                 "tests/test_condensed.py", "tests/test_admm_kernel.py", "tests/test_bench.py")
 
 
 def pytest_collection_modifyitems(items):
