@@ -32,6 +32,7 @@ import os
 import time
 
 import jax
+import numpy as np
 
 from mcts_gait import bench_generate, bench_objective, bench_planner, bench_profile, bench_qp
 from mpc_jax.mpc import MPCSetup
@@ -81,21 +82,39 @@ def _kernel_profile(setup: MPCSetup, batch: int) -> dict:
 
 
 def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config,
-                       generation: bench_generate.Programs | None) -> float:
+                       generation: bench_generate.Programs | None) -> dict:
     """The long compiles of every part in one pass of parallel threads, before anything is
     timed (on a GPU's host one program takes up to minutes, and one pass a part left most
-    cores idle): the QP benchmark's builds and solves, each planner case's search programs
-    and the exhaustive check's, the generation's round and parts. Returns the wall seconds."""
-    jobs = (bench_qp.run_jobs(setup, *bench_qp.run_inputs(setup, tuple(args.batch)),
-                              args.exact_count)
-            + bench_planner.compile_jobs(
-                planner_config, setup, tuple(args.cases), tuple(args.parallel),
-                bench_planner.networks_for(tuple(args.cases), planner_config,
-                                           policy_checkpoint=args.policy),
-                with_optimality=True)
-            + (generation.jobs() if generation else []))
+    cores idle): each planner case's search programs and the exhaustive check's, the
+    generation's round and parts, then the QP benchmark's builds and solves (the longest
+    first, so that the last to start are short). Raises the first compile error. Returns the
+    pass's wall seconds (``seconds``) and each distinct program's (``programs``: part, name,
+    the shape of its first input, seconds; slowest first)."""
+    parts = {"planner": bench_planner.compile_jobs(
+                 planner_config, setup, tuple(args.cases), tuple(args.parallel),
+                 bench_planner.networks_for(tuple(args.cases), planner_config,
+                                            policy_checkpoint=args.policy),
+                 with_optimality=True),
+             "generate": generation.jobs() if generation else [],
+             "qp": bench_qp.run_jobs(setup, *bench_qp.run_inputs(setup, tuple(args.batch)),
+                                     args.exact_count)}
+    jobs = [(part, job) for part, part_jobs in parts.items() for job in part_jobs]
     print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
-    return bench_qp.compile_all(jobs)
+    start = time.perf_counter()
+    compiled = bench_qp.compile_in_parallel([job for _, job in jobs])
+    seconds = time.perf_counter() - start
+    programs = {}
+    for (part, job), (program, took) in zip(jobs, compiled, strict=True):
+        if isinstance(program, Exception):
+            raise program
+        first = jax.tree.leaves(job[1])[:1]
+        programs.setdefault(id(program), {
+            "part": part, "program": getattr(job[0], "__name__", type(job[0]).__name__),
+            "first_input": list(np.shape(first[0])) if first else [], "seconds": took})
+    slowest = sorted(programs.values(), key=lambda row: -row["seconds"])
+    print("slowest: " + ", ".join(f"{row['part']} {row['program']} {row['first_input']} "
+                                  f"{row['seconds']:.0f} s" for row in slowest[:5]), flush=True)
+    return {"seconds": seconds, "programs": slowest}
 
 
 def main(args) -> None:
@@ -120,7 +139,8 @@ def main(args) -> None:
     generation = (bench_generate.programs(load_generate_config(), robots) if robots
                   else None)
     if gpu:
-        part("compile", lambda: compile_every_part(args, setup, planner_config, generation))
+        summary["compile"] = part("compile", lambda: compile_every_part(
+            args, setup, planner_config, generation))
         _write(args.out, "summary", summary)
     print("== QP solver ==", flush=True)
     qp = part("qp", lambda: bench_qp.run(batch_sizes=batches, repeats=args.repeats, setup=setup,

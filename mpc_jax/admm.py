@@ -112,7 +112,8 @@ class Settings:
         other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
         a GPU where the solve allows it, else 'xla'). The default is 'xla': on an H100 the
         kernel agrees with it but is slower (batch 1,920, ten iterations and a check: 7.7 ms
-        with 'highest' products, 0.95 ms with 'TF32_TF32_F32_X3', XLA 0.67 ms).
+        with 'highest' products, 0.95 ms with 'TF32_TF32_F32_X3', XLA 0.67 ms), and so it
+        is on an H200 at large batches (its best tuning 15.2 ms against 10.1 ms at 122,880).
     """
 
     eps_abs: float = 1e-3

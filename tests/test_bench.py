@@ -163,3 +163,41 @@ def test_a_solve_traced_on_the_cpu_reports_no_device_kernels():
     report = bench_qp.kernel_profile(MPCSetup(), batch=4, calls=1)
     assert report["device_planes"] == [] and report["rows"] == []
     assert report["kernels_per_call"] == 0 and report["iterations_max"] >= 10
+
+
+def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_program(
+        monkeypatch, capsys):
+    """``bench all``'s compile pass hands the planner programs to its threads before the QP
+    benchmark's short ones, reports each distinct program once (slowest first, by part), and
+    raises a compile error (the compiler is replaced: what is checked is the pass around it)."""
+    from mcts_gait import bench_all
+    from mcts_jax import search
+    from mpc_jax.condensed import MPCConfig
+    from mpc_jax.mpc import MPCSetup
+    seen = []
+
+    def fake_compile(jobs):
+        seen.extend(jobs)
+        programs = {}                                   # one program a function, as deduplicated
+        return [(programs.setdefault(job[0], object()), 10.0 if job[0] is search.plan else 1.0)
+                for job in jobs]
+    monkeypatch.setattr(bench_qp, "compile_in_parallel", fake_compile)
+    setup = MPCSetup(mpc=MPCConfig(horizon=6))
+    config = search.PlannerConfig(horizon=0.24, rollouts=5, max_expansions=2)
+    args = bench_all.with_defaults(_all_args(["--batch", "4", "--exact-count", "2", "--cases",
+                                              "b", "--parallel", "1"]), "cpu")
+    report = bench_all.compile_every_part(args, setup, config, None)
+    functions = [job[0] for job in seen]
+    planner = [i for i, job in enumerate(seen) if job[0] in (search.plan, search._search_jit)]
+    assert planner == list(range(len(planner))) and planner       # every planner job first
+    rows = report["programs"]
+    assert {k: rows[0][k] for k in ("part", "program", "seconds")} == {
+        "part": "planner", "program": "plan", "seconds": 10.0}
+    assert len(rows) == len(set(functions)) and {row["part"] for row in rows} == {"planner", "qp"}
+    assert [row["seconds"] for row in rows] == sorted((row["seconds"] for row in rows),
+                                                      reverse=True)
+    assert f"slowest: planner plan {rows[0]['first_input']} 10 s" in capsys.readouterr().out
+    monkeypatch.setattr(bench_qp, "compile_in_parallel", lambda jobs: [
+        (RuntimeError("out of memory"), 0.0)] * len(jobs))
+    with pytest.raises(RuntimeError, match="out of memory"):
+        bench_all.compile_every_part(args, setup, config, None)
