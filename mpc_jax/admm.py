@@ -177,10 +177,12 @@ class BlockDiagonal:
         return (*batch, k * r, k * c)
 
     def todense(self) -> jax.Array:
-        """The dense [..., K·r, K·c] matrix."""
+        """The dense [..., K·r, K·c] matrix; numpy blocks give a numpy matrix of their dtype
+        (float64 for the reference solvers, which JAX would round to float32)."""
         *batch, k, r, c = self.blocks.shape
-        eye = jnp.eye(k, dtype=self.blocks.dtype)
-        dense = jnp.einsum("...kab,kl->...kalb", self.blocks, eye)
+        xp = np if isinstance(self.blocks, np.ndarray) else jnp
+        eye = xp.eye(k, dtype=self.blocks.dtype)
+        dense = xp.einsum("...kab,kl->...kalb", self.blocks, eye)
         return dense.reshape(*batch, k * r, k * c)
 
     @classmethod

@@ -35,8 +35,8 @@ def _require(name: str):
 
 
 def _dense(A) -> np.ndarray:
-    if isinstance(A, BlockDiagonal):
-        return np.asarray(A.todense(), np.float64)
+    if isinstance(A, BlockDiagonal):            # densified in float64, not JAX's float32
+        return BlockDiagonal(np.asarray(A.blocks, np.float64)).todense()
     return np.asarray(A, np.float64)
 
 

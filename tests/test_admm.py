@@ -275,6 +275,22 @@ def test_block_diagonal_constraints_match_dense():
     np.testing.assert_allclose(c.x, b.x, rtol=1e-6, atol=1e-6)
 
 
+def test_numpy_blocks_densify_in_float64_for_the_reference_solvers():
+    """Blocks that differ from 1 by 1e-12 (lost in float32) are placed block by block, and the
+    reference solvers' dense A keeps them, whether the blocks come as numpy or JAX arrays."""
+    from mpc_jax import reference_solvers
+    blocks = 1.0 + 1e-12 * np.random.default_rng(8).normal(size=(2, 3, 4))
+    expected = np.zeros((6, 8))
+    expected[:3, :4], expected[3:, 4:] = blocks
+    dense = admm.BlockDiagonal(blocks).todense()
+    assert isinstance(dense, np.ndarray) and dense.dtype == np.float64
+    np.testing.assert_array_equal(dense, expected)
+    np.testing.assert_array_equal(reference_solvers._dense(admm.BlockDiagonal(blocks)), expected)
+    with jax.enable_x64(True):
+        jax_blocks = admm.BlockDiagonal(jnp.asarray(blocks))
+        np.testing.assert_array_equal(reference_solvers._dense(jax_blocks), expected)
+
+
 def test_block_count_finds_the_finest_equal_blocks():
     rng = np.random.default_rng(7)
     blocks = rng.normal(size=(4, 6, 4))
