@@ -100,13 +100,9 @@ def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config
                                      args.exact_count)}
     jobs = [(part, job) for part, part_jobs in parts.items() for job in part_jobs]
     print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
-    start = time.perf_counter()
-    compiled = bench_qp.compile_in_parallel([job for _, job in jobs])
-    seconds = time.perf_counter() - start
+    seconds, compiled = bench_qp.compile_timed([job for _, job in jobs])
     programs = {}
     for (part, job), (program, took) in zip(jobs, compiled, strict=True):
-        if isinstance(program, Exception):
-            raise program
         first = jax.tree.leaves(job[1])[:1]
         programs.setdefault(id(program), {
             "part": part, "program": getattr(job[0], "__name__", type(job[0]).__name__),

@@ -130,14 +130,20 @@ def compile_in_parallel(jobs) -> list[tuple[object, float]]:
     return [results[signature(job)] for job in jobs]
 
 
-def compile_all(jobs) -> float:
-    """:func:`compile_in_parallel`, raising the first compile error; returns the wall
-    seconds."""
+def compile_timed(jobs) -> tuple[float, list[tuple[object, float]]]:
+    """:func:`compile_in_parallel`, raising the first compile error: (the wall seconds, one
+    (compiled program, seconds) a job)."""
     start = time.perf_counter()
-    for program, _ in compile_in_parallel(jobs):
+    compiled = compile_in_parallel(jobs)
+    for program, _ in compiled:
         if isinstance(program, Exception):
             raise program
-    return time.perf_counter() - start
+    return time.perf_counter() - start, compiled
+
+
+def compile_all(jobs) -> float:
+    """:func:`compile_timed`'s wall seconds."""
+    return compile_timed(jobs)[0]
 
 
 def median_time(fn, *args, repeats: int) -> float:
