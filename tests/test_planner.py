@@ -112,18 +112,18 @@ def test_tree_never_writes_past_its_capacity():
 
 
 def test_same_key_same_plan_and_batched_equals_per_root():
-    batch_config = CONFIG                          # its one-root plan is compiled already
+    """With the suite's planner, whose one-root program the file has compiled already."""
     two = roots(2, seed=3)
     keys = jax.random.split(jax.random.key(7), 2)
-    first = search.plan(keys[0], two[0], config=batch_config, setup=SETUP)
-    again = search.plan(keys[0], two[0], config=batch_config, setup=SETUP)
+    first = search.plan(keys[0], two[0], config=CONFIG, setup=SETUP)
+    again = search.plan(keys[0], two[0], config=CONFIG, setup=SETUP)
     np.testing.assert_array_equal(first.sequence, again.sequence)
     np.testing.assert_array_equal(first.tree.cost_sum, again.tree.cost_sum)
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *two)
-    batched = jax.vmap(lambda k, r: search.plan(k, r, config=batch_config, setup=SETUP))(
+    batched = jax.vmap(lambda k, r: search.plan(k, r, config=CONFIG, setup=SETUP))(
         keys, stacked)
     for i in range(2):
-        single = search.plan(keys[i], two[i], config=batch_config, setup=SETUP)
+        single = search.plan(keys[i], two[i], config=CONFIG, setup=SETUP)
         np.testing.assert_array_equal(batched.sequence[i], single.sequence)
         assert int(batched.expansions[i]) == int(single.expansions)
         np.testing.assert_allclose(batched.tree.cost_sum[i], single.tree.cost_sum, rtol=1e-4)
