@@ -81,15 +81,29 @@ def _kernel_profile(setup: MPCSetup, batch: int) -> dict:
         return {"batch": batch, "error": bench_qp._error_text(error)}
 
 
+def _program_row(part: str, job) -> dict:
+    """A compile job's part, function name and first input's shape."""
+    first = jax.tree.leaves(job[1])[:1]
+    return {"part": part, "program": getattr(job[0], "__name__", type(job[0]).__name__),
+            "first_input": list(np.shape(first[0])) if first else []}
+
+
+def _program_name(part: str, job) -> str:
+    """``part program [shape]``, as the compile pass prints it."""
+    row = _program_row(part, job)
+    return f"{row['part']} {row['program']} {row['first_input']}"
+
+
 def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config,
                        generation: bench_generate.Programs | None) -> dict:
     """The long compiles of every part in one pass of parallel threads, before anything is
     timed (on a GPU's host one program takes up to minutes, and one pass a part left most
     cores idle): each planner case's search programs and the exhaustive check's, the
     generation's round and parts, then the QP benchmark's builds and solves (the longest
-    first, so that the last to start are short). Raises the first compile error. Returns the
-    pass's wall seconds (``seconds``) and each distinct program's (``programs``: part, name,
-    the shape of its first input, seconds; slowest first)."""
+    first, so that the last to start are short), printing each program as it is ready.
+    Raises the first compile error. Returns the pass's wall seconds (``seconds``) and each
+    distinct program's (``programs``: part, name, the shape of its first input, seconds;
+    slowest first)."""
     parts = {"planner": bench_planner.compile_jobs(
                  planner_config, setup, tuple(args.cases), tuple(args.parallel),
                  bench_planner.networks_for(tuple(args.cases), planner_config,
@@ -99,14 +113,15 @@ def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config
              "qp": bench_qp.run_jobs(setup, *bench_qp.run_inputs(setup, tuple(args.batch)),
                                      args.exact_count)}
     jobs = [(part, job) for part, part_jobs in parts.items() for job in part_jobs]
+    part_of = {id(job): part for part, job in jobs}
     print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
-    seconds, compiled = bench_qp.compile_timed([job for _, job in jobs])
+    seconds, compiled = bench_qp.compile_timed(
+        [job for _, job in jobs],
+        lambda job, took: print(f"  compiled {_program_name(part_of[id(job)], job)} in "
+                                f"{took:.0f} s", flush=True))
     programs = {}
     for (part, job), (program, took) in zip(jobs, compiled, strict=True):
-        first = jax.tree.leaves(job[1])[:1]
-        programs.setdefault(id(program), {
-            "part": part, "program": getattr(job[0], "__name__", type(job[0]).__name__),
-            "first_input": list(np.shape(first[0])) if first else [], "seconds": took})
+        programs.setdefault(id(program), {**_program_row(part, job), "seconds": took})
     slowest = sorted(programs.values(), key=lambda row: -row["seconds"])
     print("slowest: " + ", ".join(f"{row['part']} {row['program']} {row['first_input']} "
                                   f"{row['seconds']:.0f} s" for row in slowest[:5]), flush=True)

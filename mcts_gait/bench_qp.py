@@ -95,15 +95,17 @@ def _jit_solve(settings: tuple):
     return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **dict(settings)))
 
 
-def compile_in_parallel(jobs) -> list[tuple[object, float]]:
+def compile_in_parallel(jobs, done=None) -> list[tuple[object, float]]:
     """Compiles ``jobs``, a sequence of (jitted function, argument tuple) or (jitted function,
     argument tuple, static keyword arguments), in threads: XLA compiles outside the GIL, one
     thread a core, and a GPU's host takes up to a minute for one solve. Arguments may be
     arrays or ``jax.ShapeDtypeStruct``; a later call of the function with arguments of those
     shapes (and equal static keywords) uses the program compiled here, and a job that repeats
     an earlier one (the same function, argument shapes and dtypes, static keywords) is
-    compiled once. Returns one (compiled program or the exception that stopped it, seconds) a
-    job, in order."""
+    compiled once. ``done(job, seconds)``, if given, is called (in the compiling thread) as
+    each distinct program is ready, e.g. to print the progress of a pass of many minutes.
+    Returns one (compiled program or the exception that stopped it, seconds) a job, in
+    order."""
     def signature(job):
         fn, args, *static = job
         leaves, tree = jax.tree.flatten(args)
@@ -114,9 +116,13 @@ def compile_in_parallel(jobs) -> list[tuple[object, float]]:
         fn, args, *static = job
         start = time.perf_counter()
         try:
-            return fn.lower(*args, **(static or [{}])[0]).compile(), time.perf_counter() - start
+            program = fn.lower(*args, **(static or [{}])[0]).compile()
         except Exception as error:      # noqa: BLE001 - e.g. a precision the device lacks
-            return error, time.perf_counter() - start
+            program = error
+        seconds = time.perf_counter() - start
+        if done is not None:
+            done(job, seconds)
+        return program, seconds
 
     jobs = list(jobs)
     first: dict = {}
@@ -130,11 +136,11 @@ def compile_in_parallel(jobs) -> list[tuple[object, float]]:
     return [results[signature(job)] for job in jobs]
 
 
-def compile_timed(jobs) -> tuple[float, list[tuple[object, float]]]:
-    """:func:`compile_in_parallel`, raising the first compile error: (the wall seconds, one
-    (compiled program, seconds) a job)."""
+def compile_timed(jobs, done=None) -> tuple[float, list[tuple[object, float]]]:
+    """:func:`compile_in_parallel` (``done`` as there), raising the first compile error: (the
+    wall seconds, one (compiled program, seconds) a job)."""
     start = time.perf_counter()
-    compiled = compile_in_parallel(jobs)
+    compiled = compile_in_parallel(jobs, done)
     for program, _ in compiled:
         if isinstance(program, Exception):
             raise program

@@ -26,8 +26,10 @@ def test_programs_compiled_in_parallel_serve_the_later_calls(caplog):
     a = jnp.arange(12.0).reshape(3, 4)
     b = jax.ShapeDtypeStruct((5, 2), jnp.float32)
     jobs = [(square, (a,)), (shift, (a, a)), (square, (b,)), (square, (a,))]
-    results = bench_qp.compile_in_parallel(jobs)
+    ready = []
+    results = bench_qp.compile_in_parallel(jobs, lambda job, seconds: ready.append(job))
     assert len(results) == 4
+    assert sorted(map(jobs.index, ready)) == [0, 1, 2]  # each distinct program, once it is ready
     assert results[0][0] is results[3][0]              # the same job, compiled once
     assert results[0][0] is not results[2][0]          # another shape, its own program
     np.testing.assert_allclose(results[0][0](a), np.asarray(a) @ np.asarray(a).T)
@@ -176,9 +178,10 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
     from mpc_jax.mpc import MPCSetup
     seen = []
 
-    def fake_compile(jobs):
+    def fake_compile(jobs, done):
         seen.extend(jobs)
         programs = {}                                   # one program a function, as deduplicated
+        done(jobs[0], 10.0)
         return [(programs.setdefault(job[0], object()), 10.0 if job[0] is search.plan else 1.0)
                 for job in jobs]
     monkeypatch.setattr(bench_qp, "compile_in_parallel", fake_compile)
@@ -196,8 +199,10 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
     assert len(rows) == len(set(functions)) and {row["part"] for row in rows} == {"planner", "qp"}
     assert [row["seconds"] for row in rows] == sorted((row["seconds"] for row in rows),
                                                       reverse=True)
-    assert f"slowest: planner plan {rows[0]['first_input']} 10 s" in capsys.readouterr().out
-    monkeypatch.setattr(bench_qp, "compile_in_parallel", lambda jobs: [
+    out = capsys.readouterr().out
+    assert f"slowest: planner plan {rows[0]['first_input']} 10 s" in out
+    assert f"compiled planner plan {rows[0]['first_input']} in 10 s" in out
+    monkeypatch.setattr(bench_qp, "compile_in_parallel", lambda jobs, done: [
         (RuntimeError("out of memory"), 0.0)] * len(jobs))
     with pytest.raises(RuntimeError, match="out of memory"):
         bench_all.compile_every_part(args, setup, config, None)
