@@ -163,23 +163,48 @@ def median_time(fn, *args, repeats: int) -> float:
     return float(np.median(times))
 
 
-def _osqp_rate(qps, count: int, settings: admm.Settings):
-    """OSQP on the first ``count`` QPs (factorised once, q/l/u updated): (QP/s, costs, iters)."""
+def _osqp_runner(qps, count: int, settings: admm.Settings):
+    """OSQP on the first ``count`` QPs, factorised once (q, l, u updated between them): a
+    function that solves them all and returns (seconds, costs P̃, iterations)."""
     P, A = np.asarray(qps.P, np.float64), admm.BlockDiagonal(np.asarray(qps.A.blocks))
     q, l, u = (np.asarray(a, np.float64) for a in (qps.q, qps.l, qps.u))
     solver = OSQPSolver(P, q[0], A, l[0], u[0], eps_abs=settings.eps_abs,
                         eps_rel=settings.eps_rel, max_iter=settings.max_iter, rho=settings.rho,
                         sigma=settings.sigma, alpha=settings.alpha,
                         adaptive_rho=settings.adaptive_rho)
-    costs, iterations = [], []
-    start = time.perf_counter()
-    results = [solver.solve(q[i], l[i], u[i]) for i in range(count)]
-    elapsed = time.perf_counter() - start
-    for i, result in enumerate(results):
-        x = result.x if result.x is not None else np.zeros(q.shape[1])
-        costs.append(0.5 * x @ P @ x + q[i] @ x + float(qps.constant[i]))
-        iterations.append(result.iterations)
-    return count / elapsed, np.array(costs), np.array(iterations)
+
+    def solve_all():
+        start = time.perf_counter()
+        results = [solver.solve(q[i], l[i], u[i]) for i in range(count)]
+        elapsed = time.perf_counter() - start
+        costs, iterations = [], []
+        for i, result in enumerate(results):
+            x = result.x if result.x is not None else np.zeros(q.shape[1])
+            costs.append(0.5 * x @ P @ x + q[i] @ x + float(qps.constant[i]))
+            iterations.append(result.iterations)
+        return elapsed, np.array(costs), np.array(iterations)
+    return solve_all
+
+
+def side_by_side(solve, qps, osqp_count: int, settings: admm.Settings, repeats: int) -> dict:
+    """Our solve of the batch ``qps`` and OSQP on its first ``osqp_count`` QPs, timed in turns
+    (``repeats`` rounds of one solve of ours, then OSQP's; one untimed solve of ours first), so
+    that a shared machine's slow spells fall on both: the median of each, and the median and
+    range of the rounds' ratios of QP/s. Also OSQP's costs and iterations."""
+    batch = qps.q.shape[0]
+    osqp = _osqp_runner(qps, osqp_count, settings)
+    jax.block_until_ready(solve(qps))
+    ours, theirs = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(solve(qps))
+        ours.append(time.perf_counter() - start)
+        elapsed, costs, iterations = osqp()
+        theirs.append(elapsed)
+    ratios = [batch / a / (osqp_count / b) for a, b in zip(ours, theirs, strict=True)]
+    return {"solve_s": float(np.median(ours)), "osqp_qps_per_s": osqp_count / np.median(theirs),
+            "ratio": float(np.median(ratios)), "ratio_range": [min(ratios), max(ratios)],
+            "osqp_costs": costs, "osqp_iterations": iterations}
 
 
 def _exact_costs(build_exact, solve, problem, schedules, repeats: int):
@@ -633,7 +658,9 @@ def run_jobs(setup: MPCSetup, problem, schedules_of: dict, exact_count: int) -> 
 
 def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 480,
         exact_count: int = 480, setup: MPCSetup | None = None, seed: int = 0) -> dict:
-    """Runs the benchmark; returns the figures (also printed)."""
+    """Runs the benchmark; returns the figures (also printed). Each batch's solve and OSQP on
+    its first ``osqp_count`` QPs are timed in ``repeats`` alternating rounds
+    (:func:`side_by_side`): ``ratio`` is the rounds' median, ``ratio_range`` their range."""
     setup = MPCSetup() if setup is None else setup
     problem, schedules_of = run_inputs(setup, batch_sizes, seed)
     build, build_exact = jit_build(setup), jit_build_exact(setup)
@@ -656,23 +683,24 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
     for batch, schedules in schedules_of.items():
         qps = build(problem, schedules)
         build_time = median_time(build, problem, schedules, repeats=repeats)
-        solve_time = median_time(solve, qps, repeats=repeats)
+        count = min(batch, osqp_count)
+        timed = side_by_side(solve, qps, count, setup.solver, repeats)
+        solve_time, osqp_rate = timed["solve_s"], timed["osqp_qps_per_s"]
         solution = solve(qps)
         costs = np.asarray(qps.cost(solution.x))
-        count = min(batch, osqp_count)
-        osqp_rate, osqp_costs, osqp_iterations = _osqp_rate(qps, count, setup.solver)
-        cost_difference = np.abs(costs[:count] - osqp_costs) / np.abs(osqp_costs)
+        cost_difference = np.abs(costs[:count] - timed["osqp_costs"]) / np.abs(timed["osqp_costs"])
         exact = min(batch, exact_count)
         exact_costs, exact_status, exact_time = _exact_costs(build_exact, solve, problem,
                                                              schedules[:exact], repeats)
         shared_error = np.abs(costs[:exact] - exact_costs) / np.abs(exact_costs)
         row = {
             "batch": batch, "qps_per_s": batch / solve_time, "osqp_qps_per_s": osqp_rate,
-            "ratio": batch / solve_time / osqp_rate, "build_ms": 1e3 * build_time,
+            "ratio": timed["ratio"], "ratio_range": timed["ratio_range"],
+            "build_ms": 1e3 * build_time,
             "solve_ms": 1e3 * solve_time,
             "iterations_median": float(np.median(solution.iterations)),
             "iterations_max": int(np.max(solution.iterations)),
-            "osqp_iterations_median": float(np.median(osqp_iterations)),
+            "osqp_iterations_median": float(np.median(timed["osqp_iterations"])),
             "solved_fraction": float(np.mean(np.asarray(solution.status) == admm.Status.SOLVED)),
             "cost_difference_to_osqp_median": float(np.median(cost_difference)),
             "cost_difference_to_osqp_max": float(np.max(cost_difference)),

@@ -87,9 +87,10 @@ def _parser() -> argparse.ArgumentParser:
     qp.add_argument("--batch", type=_positive_int, nargs="+", default=[1, 120, 1920, 7680],
                     help="batch sizes (default: 1 120 1920 7680)")
     qp.add_argument("--repeats", type=_positive_int, default=5,
-                    help="timed repeats per batch size")
+                    help="timed repeats per batch size (rounds of one solve of ours, then "
+                         "OSQP's; the ratio is the rounds' median)")
     qp.add_argument("--osqp-count", type=_positive_int, default=480,
-                    help="QPs per batch also solved by OSQP (its rate is per QP)")
+                    help="QPs per batch also solved by OSQP in each round (its rate is per QP)")
     qp.add_argument("--exact-count", type=_positive_int, default=480,
                     help="rollouts per batch also solved with their exact per-rollout QP")
     qp.add_argument("--breakdown", action="store_true",

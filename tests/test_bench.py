@@ -206,3 +206,41 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
         (RuntimeError("out of memory"), 0.0)] * len(jobs))
     with pytest.raises(RuntimeError, match="out of memory"):
         bench_all.compile_every_part(args, setup, config, None)
+
+
+def test_side_by_side_times_ours_and_osqp_in_turns_and_takes_the_rounds_median_ratio(
+        monkeypatch):
+    """Each round is one solve of ours, then OSQP on its QPs; the ratio is the median of the
+    rounds' ratios (slow spells of a shared machine fall on both); OSQP's costs are P̃ of its
+    own optimum (here checked against Clarabel's)."""
+    from mpc_jax import admm
+    from mpc_jax.reference_solvers import clarabel_solve
+    rng = np.random.default_rng(0)
+    batch, n = 6, 3
+    M = rng.normal(size=(n, n))
+    P = M @ M.T + np.eye(n)
+    blocks = rng.normal(size=(1, 2, n))                        # one block: A is 2 × 3
+    qps = type("QPs", (), dict(P=jnp.asarray(P), q=jnp.asarray(rng.normal(size=(batch, n))),
+                               A=admm.BlockDiagonal(jnp.asarray(blocks)),
+                               l=-jnp.ones((batch, 2)), u=jnp.ones((batch, 2)),
+                               constant=jnp.full(batch, 2.0)))()
+    # The clock's readings: ours takes 1, 2, 4 s in the three rounds, OSQP 1, 1, 8 s.
+    events, clock = [], iter([0.0, 1.0, 1.0, 2.0, 2.0, 4.0, 4.0, 5.0, 5.0, 9.0, 9.0, 17.0])
+    monkeypatch.setattr(bench_qp, "time", type("Clock", (), dict(
+        perf_counter=staticmethod(lambda: next(clock)))))
+
+    def solve(qps):
+        events.append("ours")
+        return qps.q
+    original = bench_qp.OSQPSolver.solve
+    monkeypatch.setattr(bench_qp.OSQPSolver, "solve",
+                        lambda self, *a: events.append("osqp") or original(self, *a))
+    timed = bench_qp.side_by_side(solve, qps, 4, admm.Settings(eps_abs=1e-8, eps_rel=1e-8), 3)
+    assert events == ["ours"] + (["ours"] + ["osqp"] * 4) * 3
+    # Rounds' ratios (6 QPs / ours) / (4 QPs / OSQP's): 1.5, 0.75 and 3; the ratio of the
+    # medians (6 / 2) / (4 / 1) would be 0.75.
+    assert timed["ratio"] == 1.5 and timed["ratio_range"] == [0.75, 3.0]
+    assert timed["solve_s"] == 2.0 and timed["osqp_qps_per_s"] == 4.0
+    for i in range(4):
+        reference = clarabel_solve(P, np.asarray(qps.q[i]), blocks[0], -np.ones(2), np.ones(2))
+        np.testing.assert_allclose(timed["osqp_costs"][i], reference.objective + 2.0, rtol=1e-5)
