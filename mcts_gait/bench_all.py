@@ -88,9 +88,8 @@ def _program_row(part: str, job) -> dict:
             "first_input": list(np.shape(first[0])) if first else []}
 
 
-def _program_name(part: str, job) -> str:
-    """``part program [shape]``, as the compile pass prints it."""
-    row = _program_row(part, job)
+def _program_label(row: dict) -> str:
+    """A :func:`_program_row` as the compile pass prints it: ``part program [shape]``."""
     return f"{row['part']} {row['program']} {row['first_input']}"
 
 
@@ -117,14 +116,14 @@ def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config
     print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
     seconds, compiled = bench_qp.compile_timed(
         [job for _, job in jobs],
-        lambda job, took: print(f"  compiled {_program_name(part_of[id(job)], job)} in "
-                                f"{took:.0f} s", flush=True))
+        lambda job, took: print(f"  compiled {_program_label(_program_row(part_of[id(job)], job))}"
+                                f" in {took:.0f} s", flush=True))
     programs = {}
     for (part, job), (program, took) in zip(jobs, compiled, strict=True):
         programs.setdefault(id(program), {**_program_row(part, job), "seconds": took})
     slowest = sorted(programs.values(), key=lambda row: -row["seconds"])
-    print("slowest: " + ", ".join(f"{row['part']} {row['program']} {row['first_input']} "
-                                  f"{row['seconds']:.0f} s" for row in slowest[:5]), flush=True)
+    print("slowest: " + ", ".join(f"{_program_label(row)} {row['seconds']:.0f} s"
+                                  for row in slowest[:5]), flush=True)
     return {"seconds": seconds, "programs": slowest}
 
 
