@@ -111,16 +111,16 @@ def compile_every_part(args: argparse.Namespace, setup: MPCSetup, planner_config
              "generate": generation.jobs() if generation else [],
              "qp": bench_qp.run_jobs(setup, *bench_qp.run_inputs(setup, tuple(args.batch)),
                                      args.exact_count)}
-    jobs = [(part, job) for part, part_jobs in parts.items() for job in part_jobs]
-    part_of = {id(job): part for part, job in jobs}
+    jobs = [job for part_jobs in parts.values() for job in part_jobs]
+    rows = {id(job): _program_row(part, job) for part, part_jobs in parts.items()
+            for job in part_jobs}
     print(f"== compiling {len(jobs)} programs of every part in parallel ==", flush=True)
     seconds, compiled = bench_qp.compile_timed(
-        [job for _, job in jobs],
-        lambda job, took: print(f"  compiled {_program_label(_program_row(part_of[id(job)], job))}"
-                                f" in {took:.0f} s", flush=True))
+        jobs, lambda job, took: print(f"  compiled {_program_label(rows[id(job)])} in "
+                                      f"{took:.0f} s", flush=True))
     programs = {}
-    for (part, job), (program, took) in zip(jobs, compiled, strict=True):
-        programs.setdefault(id(program), {**_program_row(part, job), "seconds": took})
+    for job, (program, took) in zip(jobs, compiled, strict=True):
+        programs.setdefault(id(program), {**rows[id(job)], "seconds": took})
     slowest = sorted(programs.values(), key=lambda row: -row["seconds"])
     print("slowest: " + ", ".join(f"{_program_label(row)} {row['seconds']:.0f} s"
                                   for row in slowest[:5]), flush=True)
