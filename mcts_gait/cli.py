@@ -327,6 +327,32 @@ def _generate_arguments(parser: argparse.ArgumentParser, bench: bool) -> None:
 # for matrix products only. Only applied when the process has not set XLA_FLAGS itself.
 CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot"
 
+# glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+def keep_freed_memory() -> bool:
+    """Makes glibc's malloc keep freed memory for reuse in this process: no ``mmap`` for large
+    blocks (``M_MMAP_MAX`` 0) and no trimming of the heap (``M_TRIM_THRESHOLD``).
+
+    By default a freed block of 128 KB or more goes back to the kernel, so every call of a
+    compiled XLA:CPU program (which allocates its buffers afresh) faults them in again, page by
+    page: about 12,000 page faults, 40-60 ms of kernel time, in a solve of 1,920 QPs on a 2-core
+    CPU, and 18,000-24,000 in a vanilla plan. With this, none. The process's memory then stays
+    at its peak instead of shrinking after it. Returns whether it applied: glibc only, and not
+    where the environment already sets ``MALLOC_MMAP_MAX_`` or ``MALLOC_TRIM_THRESHOLD_``
+    (glibc reads those at start). Libraries are left alone: the command line calls this."""
+    if os.environ.keys() & {"MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"}:
+        return False
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):          # not glibc (macOS, musl without mallopt)
+        return False
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
 
 def _select_device(device: str | None) -> None:
     """Must run before JAX computes anything; checks that the platform exists."""
@@ -566,6 +592,7 @@ def _start_processes(args) -> None:
 
 def _dispatch(args) -> int:
     os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)        # before JAX starts a backend
+    keep_freed_memory()
     _start_processes(args)
     _select_device(getattr(args, "device", None))
     if args.command in ("run", "generate", "experiment"):

@@ -217,6 +217,43 @@ def test_the_default_compile_cache_follows_the_environment(monkeypatch, tmp_path
     assert cli.default_compile_cache() == str(tmp_path / "jax")
 
 
+# Page faults of writing a fresh 64 MB block (malloc, fill, free), before and after
+# keep_freed_memory, in a process of its own (mallopt lasts for the process).
+_FRESH_BLOCK_FAULTS = r"""
+import ctypes, resource
+from mcts_gait.cli import keep_freed_memory
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
+def faults(size=64 << 20):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    block = libc.malloc(size)
+    ctypes.memset(block, 1, size)
+    libc.free(block)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+faults()
+default = faults()
+applied = keep_freed_memory()
+faults()                                    # the heap grows once
+print(applied, default, faults())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_reused_without_page_faults(monkeypatch):
+    """By default glibc returns a freed 64 MB block to the kernel and the next one faults in
+    page by page (16,384 pages of 4 KB); after keep_freed_memory it comes from the heap, faulted
+    in already. Where the environment sets glibc's malloc variables, they are left alone."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", _FRESH_BLOCK_FAULTS], env=env, check=True,
+                         capture_output=True, text=True).stdout.split()
+    applied, default, kept = out[0] == "True", int(out[1]), int(out[2])
+    assert applied
+    assert default > 8000, default
+    assert kept < 100, kept
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
+    assert not cli.keep_freed_memory()
+
+
 def test_an_unwritable_default_compile_cache_warns_and_runs_without(monkeypatch, capsys,
                                                                     tmp_path):
     import jax
