@@ -341,15 +341,13 @@ def keep_freed_memory() -> bool:
     CPU, and 18,000-24,000 in a vanilla plan. With this, none. The process's memory then stays
     at its peak instead of shrinking after it. Returns whether it applied: glibc only, and not
     where the environment already sets ``MALLOC_MMAP_MAX_`` or ``MALLOC_TRIM_THRESHOLD_``
-    (glibc reads those at start). Libraries are left alone: the command line calls this."""
+    (glibc reads those at start). The library modules do not call it; the command line does."""
     if os.environ.keys() & {"MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"}:
         return False
     import ctypes
-    import ctypes.util
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):          # not glibc (macOS, musl without mallopt)
+        mallopt = ctypes.CDLL(None).mallopt      # the C library this process already runs on
+    except (OSError, AttributeError):          # no mallopt there: not glibc (macOS, musl)
         return False
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
