@@ -270,8 +270,10 @@ class BatchSimulation:
         return dataclasses.replace(self.controller_config, step_height=params.step_height,
                                    swing_kp=params.swing_kp, swing_kd=params.swing_kd)
 
-    def _physics_step(self, state: RobotState, carry, with_mpc: bool):
-        """One physics step of one robot; ``carry`` = (fell, cost sum, solves, pushes)."""
+    def _physics_step(self, state: RobotState, carry, with_mpc: jax.Array):
+        """One physics step of one robot; ``carry`` = (fell, cost sum, solves, pushes).
+        ``with_mpc`` ([] bool, the same for every robot) runs the MPC in this step (a
+        ``lax.cond``: the step is traced and compiled once, with and without it)."""
         episode, settle = self.episode, schedule.steps(self.episode.settle_time,
                                                          self.episode.timestep)
         model = self._robot_model(state)
@@ -280,15 +282,17 @@ class BatchSimulation:
         walking = schedule.walking(state.step, settle)
         command = self._command(state.params, walking)
         gait = state.gait
-        if episode.gait == "trot" and with_mpc:
+        if episode.gait == "trot":
             trot = controller.trot(measurement.time, episode.trot_frequency, episode.trot_duty,
                                    self.setup.mpc.dt)
-            gait = jax.tree.map(lambda a, b: jnp.where(walking, a, b), trot, gait)
+            gait = jax.tree.map(lambda a, b: jnp.where(walking & with_mpc, a, b), trot, gait)
         config = self._controller_config(state.params)
         control = controller.update_phase(state.control, gait, measurement, episode.timestep)
-        if with_mpc:
-            body = randomize.rigid_body(state.params, self.setup.robot)
-            control = controller.mpc_step(control, measurement, gait, command, self.setup, body)
+        body = randomize.rigid_body(state.params, self.setup.robot)
+        control = jax.lax.cond(
+            with_mpc,
+            lambda c: controller.mpc_step(c, measurement, gait, command, self.setup, body),
+            lambda c: c, control)
         torques = controller.leg_torques(control, measurement, gait, command, self.setup,
                                          config, self._limits)
         push = self._push(state.params)
@@ -301,31 +305,23 @@ class BatchSimulation:
         data = physics_advance(model, data.replace(ctrl=ctrl, xfrc_applied=force))
         fell, cost, solves, pushes = carry
         fell = fell | schedule.fallen(measurement, episode.fall_height)
-        if with_mpc:
-            cost, solves = cost + control.mpc_cost, solves + 1
+        cost = cost + jnp.where(with_mpc, control.mpc_cost, 0.0)
+        solves = solves + with_mpc.astype(jnp.int32)
         state = state._replace(data=data, control=control, timing=timing, gait=gait,
                                step=state.step + 1)
         return state, (fell, cost, solves, pushes + started.astype(jnp.int32))
 
     def _physics(self, state: RobotState):
-        """The ``plan_every`` physics steps between two plans of one robot."""
+        """The ``plan_every`` physics steps between two plans of one robot, the MPC in every
+        ``mpc_every``-th (the first included)."""
         episode = self.episode
 
-        def tick(carry, _):
-            state, stats = carry
-            state, stats = self._physics_step(state, stats, with_mpc=True)
-
-            def step(carry, _):
-                return self._physics_step(*carry, with_mpc=False), None
-
-            (state, stats), _ = jax.lax.scan(step, (state, stats), None,
-                                             length=episode.mpc_every - 1)
-            return (state, stats), None
+        def step(carry, index):
+            return self._physics_step(*carry, with_mpc=index % episode.mpc_every == 0), None
 
         stats = (jnp.zeros((), bool), jnp.zeros(()), jnp.zeros((), jnp.int32),
                  jnp.zeros((), jnp.int32))
-        (state, stats), _ = jax.lax.scan(tick, (state, stats), None,
-                                         length=episode.plan_every // episode.mpc_every)
+        (state, stats), _ = jax.lax.scan(step, (state, stats), jnp.arange(episode.plan_every))
         return state, stats
 
     def _plan(self, state: RobotState):
