@@ -1,8 +1,9 @@
-"""Runs the suite with the command line's CPU XLA flags (see ``mcts_gait.cli.CPU_XLA_FLAGS``) and
-one persistent JAX compilation cache, fresh for each session, that the test modules and the
-commands they start in subprocesses share: a program compiled once (the planner of one config,
-the generator's MJX loop) is not compiled again by a later module or a subprocess; and the test
-files in the order that keeps the two workers of ``-n auto --dist loadfile`` equally busy."""
+"""Runs the suite with the command line's CPU XLA flags (see ``mcts_gait.cli.CPU_XLA_FLAGS``) plus
+:data:`FAST_COMPILE_XLA_FLAGS`, and one persistent JAX compilation cache, fresh for each
+session, that the test modules and the commands they start in subprocesses share: a program
+compiled once (the planner of one config, the generator's MJX loop) is not compiled again by a
+later module or a subprocess; and the test files in the order that keeps the two workers of
+``-n auto --dist loadfile`` equally busy."""
 
 import atexit
 import os
@@ -11,7 +12,16 @@ import tempfile
 
 from mcts_gait.cli import CPU_XLA_FLAGS
 
-os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)
+# The suite is compile-bound (most tests compile a planner, a solver or an MJX round of their own
+# and run it briefly), so it compiles as XLA:CPU's fast-compile path does: the loop emitters
+# instead of the MLIR fusion emitters, LLVM at -O1. On the 2-core CPU (2026-12-20) a physics step
+# of the MJX loop compiled in 6.6 s instead of 16 s, the whole suite took 973 s instead of
+# 1,504 s; the programs run about 1.4x slower (a solve of 1,920 QPs: 217 ms against 154 ms) and
+# round differently in the last bits (the tests that compare two programs allow for it). The
+# command line and the library keep XLA's defaults; the benchmarks measure those.
+FAST_COMPILE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
+
+os.environ.setdefault("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_XLA_FLAGS}")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="mcts-gait-test-jax-cache-")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)

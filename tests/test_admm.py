@@ -1,5 +1,7 @@
 """The batched ADMM solver against OSQP and Clarabel, and its statuses, batching and dtypes."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -327,13 +329,17 @@ def test_warm_start_from_solution_converges_at_first_check():
 
 
 def test_jit_and_vmap_compatible():
+    """The vmapped program rounds differently in the last bits and may stop at another check
+    (at eps 1e-3: after 40 instead of 45 iterations, x 5e-3 apart), so at eps 1e-5, where the
+    two agree to 3e-5."""
     rng = np.random.default_rng(9)
     P, q, A, l, u = stack([random_feasible_qp(rng, 4, 3) for _ in range(3)])
-    direct = admm.solve(P, q, A, l, u)
-    jitted = jax.jit(admm.solve)(P, q, A, l, u)
-    mapped = jax.vmap(admm.solve)(P, q, A, l, u)
+    solve = functools.partial(admm.solve, eps_abs=1e-5, eps_rel=1e-5)
+    direct = solve(P, q, A, l, u)
+    jitted = jax.jit(solve)(P, q, A, l, u)
+    mapped = jax.vmap(solve)(P, q, A, l, u)
     for other in (jitted, mapped):
-        np.testing.assert_allclose(other.x, direct.x, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(other.x, direct.x, rtol=1e-4, atol=1e-4)
         np.testing.assert_array_equal(other.status, direct.status)
 
 

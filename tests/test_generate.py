@@ -165,8 +165,7 @@ def test_kill_9_then_the_same_command_gives_the_same_dataset(tiny_dataset, tmp_p
     then finishes: the dataset equals the uninterrupted in-process one, array for array."""
     reference, _ = tiny_dataset
     out = tmp_path / "killed"
-    env = dict(os.environ)          # the suite's compilation cache (conftest)
-    env.pop("XLA_FLAGS", None)
+    env = dict(os.environ)          # the suite's XLA flags and compilation cache (conftest)
     process = subprocess.Popen(_command(out), env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE)
     manifest = out / "manifest.json"
@@ -201,8 +200,7 @@ def test_two_processes_write_one_dataset(tiny_dataset, tmp_path):
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ)          # the suite's compilation cache (conftest)
-    env.pop("XLA_FLAGS", None)
+    env = dict(os.environ)          # the suite's XLA flags and compilation cache (conftest)
     processes = [subprocess.Popen(_command(out) + [
         "--processes", "2", "--process-id", str(i), "--coordinator", f"localhost:{port}"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
