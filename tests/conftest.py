@@ -13,12 +13,13 @@ import tempfile
 from mcts_gait.cli import CPU_XLA_FLAGS
 
 # The suite is compile-bound (most tests compile a planner, a solver or an MJX round of their own
-# and run it briefly), so it compiles as XLA:CPU's fast-compile path does: the loop emitters
-# instead of the MLIR fusion emitters, LLVM at -O1. On the 2-core CPU (2026-12-20) a physics step
-# of the MJX loop compiled in 6.6 s instead of 16 s, the whole suite took 973 s instead of
-# 1,504 s; the programs run about 1.4x slower (a solve of 1,920 QPs: 217 ms against 154 ms) and
-# round differently in the last bits (the tests that compare two programs allow for it). The
-# command line and the library keep XLA's defaults; the benchmarks measure those.
+# and run it briefly), so it asks XLA:CPU for cheaper code: its loop emitters instead of the MLIR
+# fusion emitters, LLVM at -O1 (XLA's own FAST_COMPILE preset changes nothing here). On the
+# 2-core CPU (2026-12-20) a physics step of the MJX loop compiled in 6.6 s instead of 16 s, the
+# whole suite took 973 s instead of 1,504 s; the programs run about 1.4x slower (a solve of 1,920
+# QPs: 217 ms against 154 ms) and round differently in the last bits (the tests that compare two
+# programs allow for it). The command line and the library keep their flags; the benchmarks
+# measure those.
 FAST_COMPILE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
 
 os.environ.setdefault("XLA_FLAGS", f"{CPU_XLA_FLAGS} {FAST_COMPILE_XLA_FLAGS}")
