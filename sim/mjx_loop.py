@@ -288,11 +288,12 @@ class BatchSimulation:
             gait = jax.tree.map(lambda a, b: jnp.where(walking & with_mpc, a, b), trot, gait)
         config = self._controller_config(state.params)
         control = controller.update_phase(state.control, gait, measurement, episode.timestep)
-        body = randomize.rigid_body(state.params, self.setup.robot)
-        control = jax.lax.cond(
-            with_mpc,
-            lambda c: controller.mpc_step(c, measurement, gait, command, self.setup, body),
-            lambda c: c, control)
+
+        def mpc(control):
+            body = randomize.rigid_body(state.params, self.setup.robot)
+            return controller.mpc_step(control, measurement, gait, command, self.setup, body)
+
+        control = jax.lax.cond(with_mpc, mpc, lambda control: control, control)
         torques = controller.leg_torques(control, measurement, gait, command, self.setup,
                                          config, self._limits)
         push = self._push(state.params)
