@@ -96,7 +96,7 @@ def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str
         value_fn, params = networks[kind] if kind == "vf" else (None, None)
         evaluator = evaluators.for_planner(case_config, setup, value_fn)
         late = evaluators.late_for_planner(case_config, value_fn)
-        jobs.append((search.plan, (key, root, params),
+        jobs.append((search._plan_jit, (key, root, params),
                      {"config": case_config, "setup": setup, "evaluator": evaluator}))
         state = jax.eval_shape(functools.partial(search._start, config=case_config), key, root)
         for phase in (evaluator,) if late is None else (evaluator, late):
@@ -105,8 +105,9 @@ def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str
     if with_optimality:
         small = _optimality_setup(setup)
         small_root = exhaustive.random_root(np.random.default_rng(0), small)
-        jobs += [(search.plan, (key, small_root), {"config": _optimality_config(k),
-                                                   "setup": small}) for k in parallel]
+        jobs += [(search._plan_jit, (key, small_root, None), {
+            "config": _optimality_config(k), "setup": small,
+            "evaluator": evaluators.Rollouts(_optimality_config(k), small)}) for k in parallel]
     return jobs
 
 

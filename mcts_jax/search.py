@@ -500,7 +500,6 @@ def _result(search: _Search, config: PlannerConfig, setup: MPCSetup) -> PlanResu
                       search.expansions, tree.node_count, search.qps, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "setup", "evaluator"))
 def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfig,
          setup: MPCSetup, evaluator: evaluators.Evaluator | None = None) -> PlanResult:
     """Plans the contact sequence from ``root`` (see the module doc).
@@ -519,12 +518,20 @@ def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfi
     """
     config.check_mpc(setup.mpc)
     check_root(root, setup)
+    # The default evaluator is resolved before the jitted search, so that a call without one
+    # and a call with its equal share one compiled program.
     evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
+    return _plan_jit(key, root, params, config=config, setup=setup, evaluator=evaluator)
+
+
+def _plan(key: jax.Array, root: Root, params: Any, *, config: PlannerConfig,
+          setup: MPCSetup, evaluator: evaluators.Evaluator) -> PlanResult:
     search = _search(_start(key, root, config), root, params, config.max_expansions,
                      config=config, evaluator=evaluator)
     return _result(search, config, setup)
 
 
+_plan_jit = jax.jit(_plan, static_argnames=("config", "setup", "evaluator"))
 _start_jit = jax.jit(_start, static_argnames=("config",))
 _search_jit = jax.jit(_search, static_argnames=("config", "evaluator"))
 _result_jit = jax.jit(_result, static_argnames=("config", "setup"))

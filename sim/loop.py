@@ -81,10 +81,14 @@ class Simulation:
         # The 1 kHz controller (one small program per physics step) runs on the CPU; the planner
         # on JAX's default device (a GPU where there is one), its root moved there. jit keys its
         # cache on whether arguments are committed to a device; committing every argument keeps
-        # the warm-up's compilations valid for the run (no compile mid-run).
+        # the warm-up's compilations valid for the run (no compile mid-run). Where the CPU is
+        # the default device nothing is moved or committed, so that the run's planner is the
+        # program a user's own ``search.plan`` call (of uncommitted arrays) compiles.
         host, planner_device = jax.devices("cpu")[0], jax.devices()[0]
 
         def committed(function):
+            if host == planner_device:
+                return function
             return functools.wraps(function)(
                 lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
 
@@ -92,7 +96,8 @@ class Simulation:
         self._settle, self._push = settle, push
         self._problem = committed(jax.jit(functools.partial(controller.mpc_problem,
                                                              setup=setup)))
-        self._committed = lambda tree: jax.device_put(tree, planner_device)
+        self._committed = ((lambda tree: tree) if host == planner_device
+                           else (lambda tree: jax.device_put(tree, planner_device)))
 
     # -- the physics side -------------------------------------------------------------------
 

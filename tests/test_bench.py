@@ -104,7 +104,7 @@ def test_the_planner_programs_compiled_first_serve_the_benchmarks_calls(caplog):
     config = search.PlannerConfig(horizon=0.24, rollouts=5, child_buckets=(16,),
                                   rollout_buckets=(16,), max_expansions=2)
     jobs = bench_planner.compile_jobs(config, setup, ("b",), (1,), {}, with_optimality=False)
-    assert [job[0] for job in jobs] == [search.plan, search._search_jit]
+    assert [job[0] for job in jobs] == [search._plan_jit, search._search_jit]
     bench_qp.compile_all(jobs)
     problem, timers = bench_qp.walking_root(setup, bench_planner.PUSH_VELOCITY)
     caplog.clear()
@@ -182,7 +182,7 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
         seen.extend(jobs)
         programs = {}                                   # one program a function, as deduplicated
         done(jobs[0], 10.0)
-        return [(programs.setdefault(job[0], object()), 10.0 if job[0] is search.plan else 1.0)
+        return [(programs.setdefault(job[0], object()), 10.0 if job[0] is search._plan_jit else 1.0)
                 for job in jobs]
     monkeypatch.setattr(bench_qp, "compile_in_parallel", fake_compile)
     setup = MPCSetup(mpc=MPCConfig(horizon=6))
@@ -191,17 +191,17 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
                                               "b", "--parallel", "1"]), "cpu")
     report = bench_all.compile_every_part(args, setup, config, None)
     functions = [job[0] for job in seen]
-    planner = [i for i, job in enumerate(seen) if job[0] in (search.plan, search._search_jit)]
+    planner = [i for i, job in enumerate(seen) if job[0] in (search._plan_jit, search._search_jit)]
     assert planner == list(range(len(planner))) and planner       # every planner job first
     rows = report["programs"]
     assert {k: rows[0][k] for k in ("part", "program", "seconds")} == {
-        "part": "planner", "program": "plan", "seconds": 10.0}
+        "part": "planner", "program": "_plan", "seconds": 10.0}
     assert len(rows) == len(set(functions)) and {row["part"] for row in rows} == {"planner", "qp"}
     assert [row["seconds"] for row in rows] == sorted((row["seconds"] for row in rows),
                                                       reverse=True)
     out = capsys.readouterr().out
-    assert f"slowest: planner plan {rows[0]['first_input']} 10 s" in out
-    assert f"compiled planner plan {rows[0]['first_input']} in 10 s" in out
+    assert f"slowest: planner _plan {rows[0]['first_input']} 10 s" in out
+    assert f"compiled planner _plan {rows[0]['first_input']} in 10 s" in out
     monkeypatch.setattr(bench_qp, "compile_in_parallel", lambda jobs, done: [
         (RuntimeError("out of memory"), 0.0)] * len(jobs))
     with pytest.raises(RuntimeError, match="out of memory"):

@@ -88,6 +88,27 @@ def test_mcts_walks_forward_and_is_reproducible(mcts_simulation, tmp_path):
     np.testing.assert_array_equal(again.com, log.com)
 
 
+def test_a_run_and_a_users_own_plan_use_the_programs_the_warm_up_compiled(mcts_simulation,
+                                                                           tmp_path):
+    """Where the CPU is JAX's device the loop moves and commits nothing (committed arrays are
+    another program to jit), so the run compiles nothing and a plan the user calls from a root
+    of their own is the run's compiled planner."""
+    if jax.devices()[0].platform != "cpu":
+        pytest.skip("the loop commits the planner's inputs to the accelerator")
+    from mcts_gait.bench_qp import walking_root
+    from mcts_jax import search
+    programs = (search._plan_jit._cache_size(), mcts_simulation._control._cache_size(),
+                mcts_simulation._problem._cache_size())
+    mcts_simulation.run(str(tmp_path / "run"))
+    problem, timers = walking_root(mcts_simulation.setup)
+    result = search.plan(jax.random.key(1), search.Root(problem, timers),
+                         config=mcts_simulation.config.planner, setup=mcts_simulation.setup)
+    assert int(result.status) == search.Status.CAPPED           # its 16 expansions
+    assert np.isfinite(float(result.cost))
+    assert (search._plan_jit._cache_size(), mcts_simulation._control._cache_size(),
+            mcts_simulation._problem._cache_size()) == programs
+
+
 def test_planner_roots_hold_the_executed_phase_timers(mcts_simulation, tmp_path):
     """Each logged root's timers are the time since that leg's executed contact last changed
     (read off the steps stream), so a swing begun on a tree step reads 0.24 s, not 0.239 s, when
