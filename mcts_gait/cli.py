@@ -322,10 +322,17 @@ def _generate_arguments(parser: argparse.ArgumentParser, bench: bool) -> None:
     _device_argument(parser)
 
 
-# XLA's CPU backend hands reductions and element-wise work to YNNPACK by default, whose fixed
-# cost per call dominates small batches (the control loop's single QP: about 3x slower); keep it
-# for matrix products only. Only applied when the process has not set XLA_FLAGS itself.
-CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot"
+# XLA's CPU backend hands matrix products, reductions and element-wise work to YNNPACK (its
+# fixed cost per call made the control loop's single QP about 3x slower when these flags were
+# first set). Measured interleaved on the 2-core CPU (JAX 0.10.2, 2026-12-20), against products
+# only: products and reductions (the check's infinity norms over [320, B] arrays) solve 1,920
+# QPs in 0.77x the time, 1,024 and 288 QPs (50 iterations) in 0.91x, plan from the pushed root
+# (M = 120) in 0.91x, with M = 5 in 1.01x, and the control loop's QP in 1.04x; XLA's default
+# (products fused with element-wise work as well) 0.82x at 1,920, 0.89x at 1,024, 0.93x at 288
+# QPs, 0.95x for the control loop's QP; products with element-wise fusions fail on a
+# [1, 192, 192] parameter's layout. Only applied when the process
+# has not set XLA_FLAGS itself.
+CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot,reduce"
 
 # glibc's mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
