@@ -330,8 +330,7 @@ def _generate_arguments(parser: argparse.ArgumentParser, bench: bool) -> None:
 # (M = 120) in 0.91x, with M = 5 in 1.01x, and the control loop's QP in 1.04x; XLA's default
 # (products fused with element-wise work as well) 0.82x at 1,920, 0.89x at 1,024, 0.93x at 288
 # QPs, 0.95x for the control loop's QP; products with element-wise fusions fail on a
-# [1, 192, 192] parameter's layout. Only applied when the process
-# has not set XLA_FLAGS itself.
+# [1, 192, 192] parameter's layout. Only applied when the process has not set XLA_FLAGS itself.
 CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot,reduce"
 
 # glibc's mallopt parameters (malloc.h).

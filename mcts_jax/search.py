@@ -525,6 +525,7 @@ def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfi
 
 def _plan(key: jax.Array, root: Root, params: Any, *, config: PlannerConfig,
           setup: MPCSetup, evaluator: evaluators.Evaluator) -> PlanResult:
+    """``plan`` with its evaluator given (jitted as ``_plan_jit``)."""
     search = _search(_start(key, root, config), root, params, config.max_expansions,
                      config=config, evaluator=evaluator)
     return _result(search, config, setup)
