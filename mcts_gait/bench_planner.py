@@ -107,7 +107,8 @@ def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str
         small_root = exhaustive.random_root(np.random.default_rng(0), small)
         jobs += [(search._plan_jit, (key, small_root, None), {
             "config": _optimality_config(k), "setup": small,
-            "evaluator": evaluators.Rollouts(_optimality_config(k), small)}) for k in parallel]
+            "evaluator": evaluators.for_planner(_optimality_config(k), small)})
+            for k in parallel]
     return jobs
 
 

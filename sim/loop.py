@@ -85,19 +85,20 @@ class Simulation:
         # the default device nothing is moved or committed, so that the run's planner is the
         # program a user's own ``search.plan`` call (of uncommitted arrays) compiles.
         host, planner_device = jax.devices("cpu")[0], jax.devices()[0]
-
-        def committed(function):
-            if host == planner_device:
+        if host == planner_device:
+            def committed(function):
                 return function
-            return functools.wraps(function)(
-                lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
+            self._committed = lambda tree: tree
+        else:
+            def committed(function):
+                return functools.wraps(function)(
+                    lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
+            self._committed = lambda tree: jax.device_put(tree, planner_device)
 
         self._control = committed(control)
         self._settle, self._push = settle, push
         self._problem = committed(jax.jit(functools.partial(controller.mpc_problem,
                                                              setup=setup)))
-        self._committed = ((lambda tree: tree) if host == planner_device
-                           else (lambda tree: jax.device_put(tree, planner_device)))
 
     # -- the physics side -------------------------------------------------------------------
 
