@@ -30,6 +30,12 @@ from sim.log import LogReader, LogWriter
 from sim.terrain import Terrain
 
 
+def _on_planner_device(tree):
+    """``tree``'s arrays on JAX's default device, uncommitted (read back to the host, then put
+    there as a user's arrays are): the planner's inputs."""
+    return jax.device_put(jax.device_get(tree))
+
+
 class Simulation:
     """One robot in C MuJoCo under the controller and a gait source (see the module doc)."""
 
@@ -78,22 +84,20 @@ class Simulation:
             return (state, torques, timing, started, pushing,
                     schedule.fallen(measurement, sim.fall_height))
 
-        # The 1 kHz controller (one small program per physics step) runs on the CPU; the planner
-        # on JAX's default device (a GPU where there is one), its root moved there. jit keys its
-        # cache on whether arguments are committed to a device; committing every argument keeps
-        # the warm-up's compilations valid for the run (no compile mid-run). Where the CPU is
-        # the default device nothing is moved or committed, so that the run's planner is the
-        # program a user's own ``search.plan`` call (of uncommitted arrays) compiles.
-        host, planner_device = jax.devices("cpu")[0], jax.devices()[0]
-        if host == planner_device:
+        # The 1 kHz controller (one small program per physics step) runs on the CPU, its
+        # arguments committed there; the planner runs on JAX's default device (a GPU where there
+        # is one). jit keys its cache on whether arguments are committed, so the root goes to the
+        # planner uncommitted, on the default device (`_on_planner_device`): the run's planner is
+        # then the program that a user's own ``search.plan`` call (of uncommitted arrays or of
+        # numpy arrays) compiles, on a CPU-only machine and with a GPU alike.
+        host = jax.devices("cpu")[0]
+        if host == jax.devices()[0]:
             def committed(function):
                 return function
-            self._committed = lambda tree: tree
         else:
             def committed(function):
                 return functools.wraps(function)(
                     lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
-            self._committed = lambda tree: jax.device_put(tree, planner_device)
 
         self._control = committed(control)
         self._settle, self._push = settle, push
@@ -231,9 +235,8 @@ class Simulation:
         """One plan from the executed contact state; returns (gait, plan gait, failed, seconds,
         result)."""
         cfg, planner = self.config.sim, self.config.planner
-        root = self._committed(search.Root(self._problem(state, measurement, command),
-                                           controller.phase_now(state, cfg.timestep)))
-        key = self._committed(key)
+        root = _on_planner_device(search.Root(self._problem(state, measurement, command),
+                                              controller.phase_now(state, cfg.timestep)))
         start = time.perf_counter()
         if self.policy_fn is not None:
             result = policy.plan(key, root, self.network_params, config=planner,
@@ -272,10 +275,10 @@ class Simulation:
             jax.block_until_ready(self._control(state, timing, jnp.asarray(0, jnp.int32),
                                                 measurement, gait, command, with_mpc=with_mpc))
         if self.config.sim.gait != "trot":
-            key = self._committed(jax.random.key(0))
+            key = jax.random.key(0)
             self._replan(key, state, measurement, command, None, 0.0)
             if self.config.sim.realtime and self.config.sim.gait == "mcts":
-                root = self._committed(search.Root(
+                root = _on_planner_device(search.Root(
                     self._problem(state, measurement, command),
                     controller.phase_now(state, self.config.sim.timestep)))
                 for share in (0.0, 1.0):         # both evaluators of a hybrid search compile

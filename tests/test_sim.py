@@ -90,11 +90,13 @@ def test_mcts_walks_forward_and_is_reproducible(mcts_simulation, tmp_path):
 
 def test_a_run_and_a_users_own_plan_use_the_programs_the_warm_up_compiled(mcts_simulation,
                                                                            tmp_path):
-    """Where the CPU is JAX's device the loop moves and commits nothing (committed arrays are
-    another program to jit), so the run compiles nothing and a plan the user calls from a root
-    of their own is the run's compiled planner."""
-    if jax.devices()[0].platform != "cpu":
-        pytest.skip("the loop commits the planner's inputs to the accelerator")
+    """The loop hands the planner its root uncommitted (committed arrays are another program to
+    jit), so the run compiles nothing and a plan the user calls from a root of their own is the
+    run's compiled planner; a root the controller computed committed to the host (as it is
+    where a GPU is the default device) reaches the planner uncommitted."""
+    committed_root = jax.device_put(jnp.ones(3), jax.devices("cpu")[0])
+    assert committed_root.committed
+    assert not loop._on_planner_device({"state": committed_root})["state"].committed
     from mcts_gait.bench_qp import walking_root
     from mcts_jax import search
     programs = (search._plan_jit._cache_size(), mcts_simulation._control._cache_size(),
