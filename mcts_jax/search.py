@@ -499,6 +499,17 @@ def _result(search: _Search, config: PlannerConfig, setup: MPCSetup) -> PlanResu
                       search.expansions, tree.node_count, search.qps, tree)
 
 
+def _checked(root: Root, config: PlannerConfig, setup: MPCSetup,
+             evaluator: evaluators.Evaluator | None) -> evaluators.Evaluator:
+    """Checks ``root`` and ``config`` against ``setup`` (ValueError); returns ``evaluator``, or
+    the default, ``evaluators.Rollouts(config, setup)``, where it is None. Resolved before any
+    jitted call, so that a call without an evaluator and one with its equal share one compiled
+    program."""
+    config.check_mpc(setup.mpc)
+    check_root(root, setup)
+    return evaluators.Rollouts(config, setup) if evaluator is None else evaluator
+
+
 def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfig,
          setup: MPCSetup, evaluator: evaluators.Evaluator | None = None) -> PlanResult:
     """Plans the contact sequence from ``root`` (see the module doc).
@@ -515,11 +526,7 @@ def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfi
     Returns:
       A :class:`PlanResult`. ``jax.vmap`` over (key, root) plans for many robots at once.
     """
-    config.check_mpc(setup.mpc)
-    check_root(root, setup)
-    # The default evaluator is resolved before the jitted search, so that a call without one
-    # and a call with its equal share one compiled program.
-    evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
+    evaluator = _checked(root, config, setup, evaluator)
     return _plan_jit(key, root, params, config=config, setup=setup, evaluator=evaluator)
 
 
@@ -559,9 +566,7 @@ def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
     The first call of each evaluator compiles (seconds): before the control loop starts, call
     it once with a large budget and ``late_after=1`` and once with ``late_after=0``.
     """
-    config.check_mpc(setup.mpc)
-    check_root(root, setup)
-    evaluator = evaluators.Rollouts(config, setup) if evaluator is None else evaluator
+    evaluator = _checked(root, config, setup, evaluator)
     start = clock()
     search = _start_jit(key, root, config=config)
     phases = [(evaluator, budget if late_evaluator is None else late_after * budget)]
