@@ -91,13 +91,12 @@ class Simulation:
         # then the program that a user's own ``search.plan`` call (of uncommitted arrays or of
         # numpy arrays) compiles, on a CPU-only machine and with a GPU alike.
         host = jax.devices("cpu")[0]
-        if host == jax.devices()[0]:
-            def committed(function):
+
+        def committed(function):
+            if host == jax.devices()[0]:
                 return function
-        else:
-            def committed(function):
-                return functools.wraps(function)(
-                    lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
+            return functools.wraps(function)(
+                lambda *args, **kwargs: function(*jax.device_put(args, host), **kwargs))
 
         self._control = committed(control)
         self._settle, self._push = settle, push
