@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from mcts_jax import contact, value
-from mcts_jax.search import PlannerConfig, PlanResult, Root, Status, check_root, valid_root
+from mcts_jax.search import PlannerConfig, PlanResult, Root, Status, check_inputs, valid_root
 from mcts_jax.tree import init_tree
 from mpc_jax.mpc import MPCSetup
 
@@ -53,8 +53,7 @@ def plan(key: jax.Array, root: Root, params: Any, *, config: PlannerConfig, setu
     queries, ``qps`` 0 and ``tree`` the root alone. A root with non-finite values or negative
     timers gives status FAILED and the current contact held.
     """
-    config.check_mpc(setup.mpc)
-    check_root(root, setup)
+    check_inputs(root, config, setup)
     sequence, log_probability = rollout_policy(params, root, config=config, policy_fn=policy_fn)
     valid = valid_root(root)
     current = contact.contact_index(root.timers.contact)

@@ -499,14 +499,19 @@ def _result(search: _Search, config: PlannerConfig, setup: MPCSetup) -> PlanResu
                       search.expansions, tree.node_count, search.qps, tree)
 
 
-def _checked(root: Root, config: PlannerConfig, setup: MPCSetup,
-             evaluator: evaluators.Evaluator | None) -> evaluators.Evaluator:
-    """Checks ``root`` and ``config`` against ``setup`` (ValueError); returns ``evaluator``, or
-    the default, ``evaluators.Rollouts(config, setup)``, where it is None. Resolved before any
-    jitted call, so that a call without an evaluator and one with its equal share one compiled
-    program."""
+def check_inputs(root: Root, config: PlannerConfig, setup: MPCSetup) -> None:
+    """Raises ValueError where ``config`` or the shapes of ``root`` do not match ``setup``
+    (:meth:`PlannerConfig.check_mpc`, :func:`check_root`): what every planner checks first."""
     config.check_mpc(setup.mpc)
     check_root(root, setup)
+
+
+def _checked(root: Root, config: PlannerConfig, setup: MPCSetup,
+             evaluator: evaluators.Evaluator | None) -> evaluators.Evaluator:
+    """:func:`check_inputs`, then ``evaluator``, or the default,
+    ``evaluators.Rollouts(config, setup)``, where it is None. Resolved before any jitted call,
+    so that a call without an evaluator and one with its equal share one compiled program."""
+    check_inputs(root, config, setup)
     return evaluators.Rollouts(config, setup) if evaluator is None else evaluator
 
 
