@@ -12,9 +12,9 @@ from mpc_jax import admm, condensed
 from mpc_jax.config import load_yaml
 from mpc_jax.robot import RobotParams
 
-# The solver settings the MPC QPs are tuned for (ρ after scaling; see the README's Performance
-# section for the measurements behind it).
-MPC_SOLVER = admm.Settings(rho=3e-6, check_termination=10, adaptive_rho_interval=10)
+# The solver settings the MPC QPs are tuned for (ρ after scaling; docs/performance-log.md holds
+# the measurements behind them).
+MPC_SOLVER = admm.Settings(rho=3e-5, check_termination=10, adaptive_rho_interval=10)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,7 +13,7 @@ from mpc_jax.robot import RobotParams
 
 ROBOT = RobotParams()
 CONFIG = condensed.MPCConfig(horizon=8)
-MPC_SOLVER = dict(rho=3e-6, adaptive_rho_interval=10)
+MPC_SOLVER = dict(rho=3e-5, adaptive_rho_interval=10)
 
 
 def random_problem(rng, horizon=CONFIG.horizon):

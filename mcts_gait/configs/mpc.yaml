@@ -28,7 +28,7 @@ solver:                            # mpc_jax.admm.Settings (OSQP's names)
   eps_abs: 0.001
   eps_rel: 0.001
   max_iter: 4000
-  rho: 3.0e-6
+  rho: 3.0e-5
   sigma: 1.0e-6
   alpha: 1.6
   adaptive_rho: true

@@ -11,7 +11,7 @@ mpc:
   dt: 0.04
 
 solver:
-  rho: 3.0e-6
+  rho: 3.0e-5
   check_termination: 10
   adaptive_rho_interval: 10
   max_iter: 200                    # a warm-started control-loop solve needs far fewer
