@@ -3,10 +3,12 @@
 The scenario is one MCTS expansion's worth of rollouts from a robot trotting at 0.3 m/s: B random
 completions (uniform over the contacts allowed by the timing rules) of the paper's tree (dt 0.08 s,
 horizon 0.64 s) → B condensed QPs of 192 forces and 320 rows sharing P and A. For each batch size:
-our QPs/s and OSQP's on the same problems (same eps, ρ, α, σ; both cold), the ratio, the median
-tracking-cost difference to OSQP, iterations, the error of the shared-P approximation against
-the exact per-rollout QPs, and the throughput of those exact QPs (each its own P, batched mode:
-``planner.rollout_model: exact``). Then the control loop's single warm-started MPC solve.
+our QPs/s and OSQP's on the same problems (the same settings, both cold; OSQP restarted from the
+settings' ρ at every QP, and also as its workspace carries ρ over, see :func:`side_by_side`), the
+ratios, the tracking-cost differences to OSQP, iterations, the error of the shared-P
+approximation against the exact per-rollout QPs, and the throughput of those exact QPs (each its
+own P, batched mode: ``planner.rollout_model: exact``). Then the control loop's single
+warm-started MPC solve.
 """
 
 from __future__ import annotations
@@ -163,19 +165,33 @@ def median_time(fn, *args, repeats: int) -> float:
     return float(np.median(times))
 
 
-def _osqp_runner(qps, count: int, settings: admm.Settings):
-    """OSQP on the first ``count`` QPs, factorised once (q, l, u updated between them): a
-    function that solves them all and returns (seconds, costs P̃, iterations)."""
+def _osqp_runner(qps, count: int, settings: admm.Settings, restart: bool = True):
+    """OSQP on the first ``count`` QPs with the settings of ours (tolerances, ρ, σ, α, the ρ
+    adaptation and its interval, the check interval) in one workspace, set up for the first
+    (scaled, factorised) and updated to each (q, l, u): a function that solves them all and
+    returns (seconds, costs P̃, iterations).
+
+    ``restart``: each QP starts from ``settings.rho``, as ours do (one refactorisation per QP
+    when the QP before adapted ρ away from it). Without it each starts from the ρ that the QP
+    before ended with, OSQP's workspace as it stands: no refactorisation, but that ρ ends some
+    QPs at OSQP's tolerance far from their optimum, and a QP's answer depends on the QPs solved
+    before it."""
     P, A = np.asarray(qps.P, np.float64), admm.BlockDiagonal(np.asarray(qps.A.blocks))
     q, l, u = (np.asarray(a, np.float64) for a in (qps.q, qps.l, qps.u))
     solver = OSQPSolver(P, q[0], A, l[0], u[0], eps_abs=settings.eps_abs,
                         eps_rel=settings.eps_rel, max_iter=settings.max_iter, rho=settings.rho,
                         sigma=settings.sigma, alpha=settings.alpha,
-                        adaptive_rho=settings.adaptive_rho)
+                        adaptive_rho=settings.adaptive_rho,
+                        adaptive_rho_interval=settings.adaptive_rho_interval,
+                        check_termination=settings.check_termination)
 
     def solve_all():
         start = time.perf_counter()
-        results = [solver.solve(q[i], l[i], u[i]) for i in range(count)]
+        results = []
+        for i in range(count):
+            if restart:
+                solver.set_rho(settings.rho)
+            results.append(solver.solve(q[i], l[i], u[i]))
         elapsed = time.perf_counter() - start
         costs, iterations = [], []
         for i, result in enumerate(results):
@@ -188,23 +204,33 @@ def _osqp_runner(qps, count: int, settings: admm.Settings):
 
 def side_by_side(solve, qps, osqp_count: int, settings: admm.Settings, repeats: int) -> dict:
     """Our solve of the batch ``qps`` and OSQP on its first ``osqp_count`` QPs, timed in turns
-    (``repeats`` rounds of one solve of ours, then OSQP's; one untimed solve of ours first), so
-    that a shared machine's slow spells fall on both: the median of each, and the median and
-    range of the rounds' ratios of QP/s. Also OSQP's costs and iterations."""
+    (``repeats`` rounds of one solve of ours, then OSQP's restarted at every QP, then OSQP's
+    carrying ρ over; one untimed solve of ours first), so that a shared machine's slow spells
+    fall on all: the median of each, and the median and range of the rounds' ratios of QP/s.
+    Also OSQP's costs and iterations. The ratio is against OSQP restarted, whose answers are as
+    close to the optimum as ours; ``carried`` holds the figures of the workspace as it stands
+    (:func:`_osqp_runner`)."""
     batch = qps.q.shape[0]
-    osqp = _osqp_runner(qps, osqp_count, settings)
+    runners = {"restarted": _osqp_runner(qps, osqp_count, settings),
+               "carried": _osqp_runner(qps, osqp_count, settings, restart=False)}
     jax.block_until_ready(solve(qps))
-    ours, theirs = [], []
+    ours, theirs, last = [], {name: [] for name in runners}, {}
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(solve(qps))
         ours.append(time.perf_counter() - start)
-        elapsed, costs, iterations = osqp()
-        theirs.append(elapsed)
-    ratios = [batch / a / (osqp_count / b) for a, b in zip(ours, theirs, strict=True)]
-    return {"solve_s": float(np.median(ours)), "osqp_qps_per_s": osqp_count / np.median(theirs),
-            "ratio": float(np.median(ratios)), "ratio_range": [min(ratios), max(ratios)],
-            "osqp_costs": costs, "osqp_iterations": iterations}
+        for name, runner in runners.items():
+            elapsed, *last[name] = runner()
+            theirs[name].append(elapsed)
+
+    def figures(name):
+        ratios = [batch / a / (osqp_count / b) for a, b in zip(ours, theirs[name], strict=True)]
+        costs, iterations = last[name]
+        return {"osqp_qps_per_s": osqp_count / np.median(theirs[name]),
+                "ratio": float(np.median(ratios)), "ratio_range": [min(ratios), max(ratios)],
+                "osqp_costs": costs, "osqp_iterations": iterations}
+    return {"solve_s": float(np.median(ours))} | figures("restarted") | {
+        "carried": figures("carried")}
 
 
 def _exact_costs(build_exact, solve, problem, schedules, repeats: int):
@@ -675,9 +701,12 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
               "solver": dataclasses.asdict(setup.solver), "compile_s": compile_s,
               "batches": []}
     print(f"device {report['device']}, {report['variables']} variables, {report['rows']} rows, "
-          f"eps {setup.solver.eps_abs:g}/{setup.solver.eps_rel:g}, rho {setup.solver.rho:g}")
-    header = (f"{'batch':>6} {'ours QP/s':>11} {'OSQP QP/s':>10} {'ratio':>7} {'build ms':>9} "
-              f"{'solve ms':>9} {'iters med/max':>13} {'OSQP iters':>10} {'dP~ OSQP':>9} "
+          f"eps {setup.solver.eps_abs:g}/{setup.solver.eps_rel:g}, rho {setup.solver.rho:g}; "
+          "OSQP restarted from that rho at every QP (ratio), and carrying rho over from QP to "
+          "QP (carried)")
+    header = (f"{'batch':>6} {'ours QP/s':>11} {'OSQP QP/s':>10} {'ratio':>7} {'carried':>8} "
+              f"{'ratio':>7} {'build ms':>9} {'solve ms':>9} {'iters med/max':>13} "
+              f"{'OSQP iters':>10} {'dP~ OSQP med/max':>17} {'carried':>15} "
               f"{'shared err mean/max':>20} {'exact QP/s':>10}")
     print(header)
     for batch, schedules in schedules_of.items():
@@ -688,7 +717,10 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         solve_time, osqp_rate = timed["solve_s"], timed["osqp_qps_per_s"]
         solution = solve(qps)
         costs = np.asarray(qps.cost(solution.x))
-        cost_difference = np.abs(costs[:count] - timed["osqp_costs"]) / np.abs(timed["osqp_costs"])
+        carried = timed["carried"]
+        cost_difference, carried_difference = (
+            np.abs(costs[:count] - osqp) / np.abs(osqp)
+            for osqp in (timed["osqp_costs"], carried["osqp_costs"]))
         exact = min(batch, exact_count)
         exact_costs, exact_status, exact_time = _exact_costs(build_exact, solve, problem,
                                                              schedules[:exact], repeats)
@@ -705,6 +737,11 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
             "cost_difference_to_osqp_median": float(np.median(cost_difference)),
             "cost_difference_to_osqp_max": float(np.max(cost_difference)),
             "osqp_compared": count,
+            "carried": {"osqp_qps_per_s": carried["osqp_qps_per_s"], "ratio": carried["ratio"],
+                        "ratio_range": carried["ratio_range"],
+                        "osqp_iterations_median": float(np.median(carried["osqp_iterations"])),
+                        "cost_difference_to_osqp_median": float(np.median(carried_difference)),
+                        "cost_difference_to_osqp_max": float(np.max(carried_difference))},
             "shared_error_mean": float(np.mean(shared_error)),
             "shared_error_max": float(np.max(shared_error)),
             "exact_compared": exact,
@@ -713,10 +750,14 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         }
         report["batches"].append(row)
         print(f"{batch:>6} {row['qps_per_s']:>11.0f} {osqp_rate:>10.0f} {row['ratio']:>6.1f}x "
+              f"{carried['osqp_qps_per_s']:>8.0f} {carried['ratio']:>6.1f}x "
               f"{row['build_ms']:>9.2f} {row['solve_ms']:>9.2f} "
               f"{row['iterations_median']:>6.0f}/{row['iterations_max']:<6d} "
               f"{row['osqp_iterations_median']:>10.0f} "
-              f"{100 * row['cost_difference_to_osqp_median']:>8.2f}% "
+              f"{100 * row['cost_difference_to_osqp_median']:>7.2f}%/"
+              f"{100 * row['cost_difference_to_osqp_max']:<7.2f}% "
+              f"{100 * np.median(carried_difference):>6.2f}%/"
+              f"{100 * np.max(carried_difference):<6.2f}% "
               f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:<6.2f}% "
               f"{row['exact_qps_per_s']:>10.0f}", flush=True)
     latency = control_loop_latency(setup)

@@ -58,6 +58,11 @@ class OSQPSolver:
                            warm_starting=warm_starting, polishing=False, verbose=False,
                            **extra)
 
+    def set_rho(self, rho: float) -> None:
+        """Sets ρ (a refactorisation): what a cold start from the settings' ρ needs once OSQP's
+        adaptation has moved it."""
+        self._solver.update_settings(rho=rho)
+
     def solve(self, q=None, l=None, u=None) -> Reference:
         if q is not None or l is not None or u is not None:
             self._solver.update(q=None if q is None else np.asarray(q, np.float64),

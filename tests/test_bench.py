@@ -210,9 +210,10 @@ def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_progra
 
 def test_side_by_side_times_ours_and_osqp_in_turns_and_takes_the_rounds_median_ratio(
         monkeypatch):
-    """Each round is one solve of ours, then OSQP on its QPs; the ratio is the median of the
-    rounds' ratios (slow spells of a shared machine fall on both); OSQP's costs are P̃ of its
-    own optimum (here checked against Clarabel's)."""
+    """Each round is one solve of ours, then OSQP on its QPs restarted at each, then OSQP
+    carrying ρ over; each ratio is the median of the rounds' ratios (slow spells of a shared
+    machine fall on all); OSQP's costs are P̃ of its own optimum (here checked against
+    Clarabel's)."""
     from mpc_jax import admm
     from mpc_jax.reference_solvers import clarabel_solve
     rng = np.random.default_rng(0)
@@ -224,8 +225,14 @@ def test_side_by_side_times_ours_and_osqp_in_turns_and_takes_the_rounds_median_r
                                A=admm.BlockDiagonal(jnp.asarray(blocks)),
                                l=-jnp.ones((batch, 2)), u=jnp.ones((batch, 2)),
                                constant=jnp.full(batch, 2.0)))()
-    # The clock's readings: ours takes 1, 2, 4 s in the three rounds, OSQP 1, 1, 8 s.
-    events, clock = [], iter([0.0, 1.0, 1.0, 2.0, 2.0, 4.0, 4.0, 5.0, 5.0, 9.0, 9.0, 17.0])
+    # Seconds per round of ours, OSQP restarted and OSQP carried: the clock reads their sums.
+    durations = [(1.0, 1.0, 2.0), (2.0, 1.0, 4.0), (4.0, 8.0, 2.0)]
+    readings, now = [], 0.0
+    for seconds in (d for round_ in durations for d in round_):
+        readings += [now, now + seconds]
+        now += seconds
+    clock = iter(readings)
+    events = []
     monkeypatch.setattr(bench_qp, "time", type("Clock", (), dict(
         perf_counter=staticmethod(lambda: next(clock)))))
 
@@ -236,11 +243,50 @@ def test_side_by_side_times_ours_and_osqp_in_turns_and_takes_the_rounds_median_r
     monkeypatch.setattr(bench_qp.OSQPSolver, "solve",
                         lambda self, *a: events.append("osqp") or original(self, *a))
     timed = bench_qp.side_by_side(solve, qps, 4, admm.Settings(eps_abs=1e-8, eps_rel=1e-8), 3)
-    assert events == ["ours"] + (["ours"] + ["osqp"] * 4) * 3
-    # Rounds' ratios (6 QPs / ours) / (4 QPs / OSQP's): 1.5, 0.75 and 3; the ratio of the
-    # medians (6 / 2) / (4 / 1) would be 0.75.
+    assert events == ["ours"] + (["ours"] + ["osqp"] * 8) * 3
+    # Rounds' ratios (6 QPs / ours) / (4 QPs / OSQP's), restarted: 1.5, 0.75 and 3; the ratio of
+    # the medians (6 / 2) / (4 / 1) would be 0.75. Carried: 3, 3 and 0.75.
     assert timed["ratio"] == 1.5 and timed["ratio_range"] == [0.75, 3.0]
     assert timed["solve_s"] == 2.0 and timed["osqp_qps_per_s"] == 4.0
+    assert timed["carried"]["ratio"] == 3.0 and timed["carried"]["ratio_range"] == [0.75, 3.0]
+    assert timed["carried"]["osqp_qps_per_s"] == 2.0
     for i in range(4):
         reference = clarabel_solve(P, np.asarray(qps.q[i]), blocks[0], -np.ones(2), np.ones(2))
-        np.testing.assert_allclose(timed["osqp_costs"][i], reference.objective + 2.0, rtol=1e-5)
+        for costs in (timed["osqp_costs"], timed["carried"]["osqp_costs"]):
+            np.testing.assert_allclose(costs[i], reference.objective + 2.0, rtol=1e-5)
+
+
+def _small_qps(rng, batch: int):
+    """``batch`` QPs of 6 variables sharing P and a block-diagonal A (two 3 × 3 blocks), their
+    linear costs of scales 1 to 10^(batch - 1), so that OSQP's ρ adaptation moves ρ differently
+    for each."""
+    from mpc_jax import admm
+    M = rng.normal(size=(6, 6))
+    scales = 10.0 ** np.arange(batch)[:, None]
+    return type("QPs", (), dict(P=jnp.asarray(M @ M.T + 0.1 * np.eye(6)),
+                                q=jnp.asarray(scales * rng.normal(size=(batch, 6))),
+                                A=admm.BlockDiagonal(jnp.asarray(rng.normal(size=(2, 3, 3)))),
+                                l=-jnp.ones((batch, 6)), u=jnp.ones((batch, 6)),
+                                constant=jnp.zeros(batch)))()
+
+
+def test_the_osqp_reference_restarted_carries_nothing_from_one_qp_to_the_next():
+    """OSQP shares one workspace over a batch's QPs: set up (scaled, factorised) for the first,
+    then updated to each. Restarted, a QP's answer does not depend on the QPs solved between
+    the first and it; carried over, the ρ one QP ended with starts the next and changes its
+    answer (these QPs' linear costs differ by powers of 10, so each moves ρ elsewhere)."""
+    from mpc_jax import admm
+    qps = _small_qps(np.random.default_rng(1), 5)
+    settings = admm.Settings()
+
+    def rows(*index):
+        index = np.asarray(index)
+        return type("QPs", (), {name: getattr(qps, name)[index] for name in ("q", "l", "u",
+                                                                              "constant")}
+                    | dict(P=qps.P, A=qps.A))()
+    for restart in (True, False):
+        _, in_turn, iterations = bench_qp._osqp_runner(qps, 5, settings, restart)()
+        after_the_first = [bench_qp._osqp_runner(rows(0, i), 2, settings, restart)()[1][1]
+                           for i in range(1, 5)]
+        assert np.all(iterations < settings.max_iter)      # each one solved, not cut off
+        assert np.array_equal(in_turn[1:], after_the_first) == restart
