@@ -86,7 +86,9 @@ class Settings:
       eps_abs, eps_rel: absolute and relative tolerances of the primal and dual residuals.
       eps_prim_inf, eps_dual_inf: tolerances of the infeasibility certificates.
       max_iter: iteration limit.
-      rho: initial ADMM step size ρ.
+      rho: initial ADMM step size ρ (of the scaled problem). OSQP's 0.1 is the default; the
+        condensed SRB-MPC QPs converge in the fewest iterations from 3e-5 with checks and ρ
+        updates every 10 iterations (``mpc_jax.mpc.MPC_SOLVER``, the MPC's settings).
       sigma: regularisation σ of the x-update.
       alpha: over-relaxation α in (0, 2).
       adaptive_rho: adapt ρ to balance the residuals.
