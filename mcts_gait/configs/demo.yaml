@@ -7,10 +7,7 @@ mpc:
   horizon: 16                      # x dt = 0.64 s, the planner's horizon
   dt: 0.04
 
-solver:
-  rho: 3.0e-5
-  check_termination: 10
-  adaptive_rho_interval: 10
+solver:                            # mpc_jax.mpc.MPC_SOLVER, but for:
   max_iter: 200                    # a warm-started control-loop solve needs far fewer
 
 planner:
