@@ -233,6 +233,17 @@ def side_by_side(solve, qps, osqp_count: int, settings: admm.Settings, repeats: 
         "carried": figures("carried")}
 
 
+def _osqp_figures(timed: dict, costs: np.ndarray) -> dict:
+    """OSQP's rate, the ratio and our P̃ ``costs`` against OSQP's, of one of the OSQP runs of
+    :func:`side_by_side` (``timed`` or its ``carried``)."""
+    difference = np.abs(costs - timed["osqp_costs"]) / np.abs(timed["osqp_costs"])
+    return {"osqp_qps_per_s": timed["osqp_qps_per_s"], "ratio": timed["ratio"],
+            "ratio_range": timed["ratio_range"],
+            "osqp_iterations_median": float(np.median(timed["osqp_iterations"])),
+            "cost_difference_to_osqp_median": float(np.median(difference)),
+            "cost_difference_to_osqp_max": float(np.max(difference))}
+
+
 def _exact_costs(build_exact, solve, problem, schedules, repeats: int):
     """(P̃, status, median solve time [s]) of the exact per-rollout QPs of the given schedules
     (each its own P: batched mode, what ``planner.rollout_model: exact`` solves)."""
@@ -714,34 +725,22 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
         build_time = median_time(build, problem, schedules, repeats=repeats)
         count = min(batch, osqp_count)
         timed = side_by_side(solve, qps, count, setup.solver, repeats)
-        solve_time, osqp_rate = timed["solve_s"], timed["osqp_qps_per_s"]
+        solve_time = timed["solve_s"]
         solution = solve(qps)
         costs = np.asarray(qps.cost(solution.x))
-        carried = timed["carried"]
-        cost_difference, carried_difference = (
-            np.abs(costs[:count] - osqp) / np.abs(osqp)
-            for osqp in (timed["osqp_costs"], carried["osqp_costs"]))
         exact = min(batch, exact_count)
         exact_costs, exact_status, exact_time = _exact_costs(build_exact, solve, problem,
                                                              schedules[:exact], repeats)
         shared_error = np.abs(costs[:exact] - exact_costs) / np.abs(exact_costs)
         row = {
-            "batch": batch, "qps_per_s": batch / solve_time, "osqp_qps_per_s": osqp_rate,
-            "ratio": timed["ratio"], "ratio_range": timed["ratio_range"],
+            "batch": batch, "qps_per_s": batch / solve_time, **_osqp_figures(timed, costs[:count]),
             "build_ms": 1e3 * build_time,
             "solve_ms": 1e3 * solve_time,
             "iterations_median": float(np.median(solution.iterations)),
             "iterations_max": int(np.max(solution.iterations)),
-            "osqp_iterations_median": float(np.median(timed["osqp_iterations"])),
             "solved_fraction": float(np.mean(np.asarray(solution.status) == admm.Status.SOLVED)),
-            "cost_difference_to_osqp_median": float(np.median(cost_difference)),
-            "cost_difference_to_osqp_max": float(np.max(cost_difference)),
             "osqp_compared": count,
-            "carried": {"osqp_qps_per_s": carried["osqp_qps_per_s"], "ratio": carried["ratio"],
-                        "ratio_range": carried["ratio_range"],
-                        "osqp_iterations_median": float(np.median(carried["osqp_iterations"])),
-                        "cost_difference_to_osqp_median": float(np.median(carried_difference)),
-                        "cost_difference_to_osqp_max": float(np.max(carried_difference))},
+            "carried": _osqp_figures(timed["carried"], costs[:count]),
             "shared_error_mean": float(np.mean(shared_error)),
             "shared_error_max": float(np.max(shared_error)),
             "exact_compared": exact,
@@ -749,15 +748,17 @@ def run(batch_sizes=(1, 120, 1920, 7680), repeats: int = 5, osqp_count: int = 48
             "exact_qps_per_s": exact / exact_time,
         }
         report["batches"].append(row)
-        print(f"{batch:>6} {row['qps_per_s']:>11.0f} {osqp_rate:>10.0f} {row['ratio']:>6.1f}x "
+        carried = row["carried"]
+        print(f"{batch:>6} {row['qps_per_s']:>11.0f} {row['osqp_qps_per_s']:>10.0f} "
+              f"{row['ratio']:>6.1f}x "
               f"{carried['osqp_qps_per_s']:>8.0f} {carried['ratio']:>6.1f}x "
               f"{row['build_ms']:>9.2f} {row['solve_ms']:>9.2f} "
               f"{row['iterations_median']:>6.0f}/{row['iterations_max']:<6d} "
               f"{row['osqp_iterations_median']:>10.0f} "
               f"{100 * row['cost_difference_to_osqp_median']:>7.2f}%/"
               f"{100 * row['cost_difference_to_osqp_max']:<7.2f}% "
-              f"{100 * np.median(carried_difference):>6.2f}%/"
-              f"{100 * np.max(carried_difference):<6.2f}% "
+              f"{100 * carried['cost_difference_to_osqp_median']:>6.2f}%/"
+              f"{100 * carried['cost_difference_to_osqp_max']:<6.2f}% "
               f"{100 * row['shared_error_mean']:>9.2f}%/{100 * row['shared_error_max']:<6.2f}% "
               f"{row['exact_qps_per_s']:>10.0f}", flush=True)
     latency = control_loop_latency(setup)
