@@ -216,13 +216,16 @@ def shared_linear_model(reference: jax.Array, feet: jax.Array, forces: jax.Array
     states = reference[:feet.shape[1]]
     weights = (jnp.ones(feet.shape[:1], feet.dtype) if weights is None
                else weights.astype(feet.dtype))
-    w = weights[:, None, None, None]
-    stance = (forces[..., 2:3] > 0).astype(feet.dtype) * w              # [B, N, 4, 1]
-    count = jnp.sum(stance, axis=0)
-    mean_stance = jnp.sum(stance * feet, axis=0) / jnp.maximum(count, 1e-9)
-    mean_all = jnp.sum(w * feet, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1e-9)
-    mean_feet = jnp.where(count > 0, mean_stance, mean_all)
-    mean_forces = jnp.sum(w * forces, axis=0) / jnp.maximum(jnp.sum(w, axis=0), 1e-9)
+
+    def total(x):             # Σ_b weight_b x_b, as a product with the weights (a GEMV)
+        return jnp.tensordot(weights, x, axes=1)
+
+    stance = (forces[..., 2:3] > 0).astype(feet.dtype)                  # [B, N, 4, 1]
+    count = total(stance)
+    weight_sum = jnp.maximum(jnp.sum(weights), 1e-9)
+    mean_feet = jnp.where(count > 0, total(stance * feet) / jnp.maximum(count, 1e-9),
+                          total(feet) / weight_sum)
+    mean_forces = total(forces) / weight_sum
     A, B, _ = jax.vmap(lambda x, f, r: _continuous_model(x, f, r, body))(
         states, mean_forces, mean_feet)
 
@@ -336,7 +339,8 @@ def friction_constraints(schedule: jax.Array, body: srb.RigidBody,
     f_max = config.max_normal_force * body.mass * body.gravity
     stance = schedule.astype(dtype)[..., None]                       # [..., N, 4, 1]
     upper = upper_fixed + stance * f_max * jnp.array([0, 0, 0, 0, 1.0], dtype)
-    reference_rows = jnp.einsum("rc,...c->...r", block, force_reference(schedule, body))
+    vertical = force_reference(schedule, body)[..., 2:3]                  # [..., N, 4, 1]
+    reference_rows = vertical * block[:, 2]       # A f_ref: the force reference is vertical
     batch = schedule.shape[:-2]
     lower = (lower - reference_rows).reshape(batch + (-1,))
     return A, lower, (upper - reference_rows).reshape(batch + (-1,))

@@ -92,9 +92,12 @@ def foot_positions(schedule: jax.Array, contact: jax.Array, feet: jax.Array, sta
     touchdown = stance & ~previous
     # Index of the latest touchdown at or before each step (-1: none yet).
     steps = jnp.arange(horizon)[:, None]
-    last = jax.lax.cummax(jnp.where(touchdown, steps, -1), axis=0)
+    # (Running extrema by associative scans: log2 N elementwise levels, where cummax and cummin
+    # lower to a reduce-window of N² work.)
+    last = jax.lax.associative_scan(jnp.maximum, jnp.where(touchdown, steps, -1), axis=0)
     # The next touchdown at or after each step, for swing steps (horizon: none in the horizon).
-    nxt = jax.lax.cummin(jnp.where(touchdown, steps, horizon), axis=0, reverse=True)
+    nxt = jax.lax.associative_scan(jnp.minimum, jnp.where(touchdown, steps, horizon), axis=0,
+                                   reverse=True)
     in_first_stance = stance & (last < 0)
     swing_target = jnp.clip(nxt, 0, horizon - 1)
     index = jnp.where(stance, jnp.maximum(last, 0), swing_target)
