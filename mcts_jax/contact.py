@@ -96,25 +96,40 @@ def advance(state: ContactState, contact: jax.Array, duration: float) -> Contact
     return ContactState(contact, swing, stance)
 
 
+def uniform_choice(u: jax.Array, mask: jax.Array) -> jax.Array:
+    """The index of the ⌊u·k⌋-th set entry of ``mask`` [..., C] (k set entries), for ``u``
+    [...] uniform in [0, 1): an index drawn uniformly among the set ones (0 where none is)."""
+    size = mask.shape[-1]
+    # The running count of set entries, as a product with a triangle of ones (a cumsum of 16
+    # entries is a reduce-window on XLA:CPU, several times slower).
+    running = mask.astype(jnp.float32) @ jnp.asarray(np.triu(np.ones((size, size), np.float32)))
+    count = running[..., -1]
+    rank = jnp.minimum(jnp.floor(u * count), jnp.maximum(count - 1, 0))
+    return jnp.argmax(running > rank[..., None], axis=-1).astype(jnp.int32)
+
+
 def random_completion(key: jax.Array, state: ContactState, length: int, duration: float,
                       rules: TimingRules, max_swing_legs: int = NUM_LEGS) -> jax.Array:
     """A random continuation of ``length`` contacts, each drawn uniformly among the feasible ones
     with at most ``max_swing_legs`` legs in swing (among all feasible ones where the timing
     rules leave none with so few: the continuation always obeys ``rules``).
 
+    One uniform number a step (:func:`uniform_choice`), all drawn at once: the search draws
+    16·M completions an expansion, and a categorical draw (16 Gumbel numbers a step, each a
+    Threefry hash) cost more than the rest of the expansion's bookkeeping together.
+
     Returns:
       [length, 4] bool contacts (each held for ``duration``).
     """
     few = jnp.sum(~jnp.asarray(CONTACTS), axis=1) <= max_swing_legs
 
-    def step(state, key):
+    def step(state, u):
         mask = feasible_contacts(state, rules)
         mask = jnp.where(jnp.any(mask & few), mask & few, mask)
-        index = jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf))
-        contact = jnp.asarray(CONTACTS)[index]
+        contact = jnp.asarray(CONTACTS)[uniform_choice(u, mask)]
         return advance(state, contact, duration), contact
 
-    _, contacts = jax.lax.scan(step, state, jax.random.split(key, length))
+    _, contacts = jax.lax.scan(step, state, jax.random.uniform(key, (length,)), unroll=True)
     return contacts
 
 

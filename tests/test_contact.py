@@ -124,3 +124,31 @@ def test_schedule_repeats_each_tree_step():
     np.testing.assert_array_equal(schedule[1::2], sequence)
     with pytest.raises(ValueError, match="multiple"):
         contact.to_schedule(sequence, 0.1, 0.04)
+
+
+def test_uniform_choice_gives_each_set_entry_an_equal_share():
+    """Evenly spaced u in [0, 1) land on every set entry equally often, never on an unset one;
+    an empty mask gives 0."""
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        mask = rng.random(16) < 0.4
+        mask[rng.integers(16)] = True
+        draws = 100 * int(mask.sum())
+        u = (np.arange(draws) + 0.5) / draws
+        chosen = np.asarray(contact.uniform_choice(jnp.asarray(u, jnp.float32),
+                                                   jnp.broadcast_to(jnp.asarray(mask),
+                                                                    (draws, 16))))
+        np.testing.assert_array_equal(np.bincount(chosen, minlength=16), 100 * mask)
+    assert int(contact.uniform_choice(jnp.float32(0.7), jnp.zeros(16, bool))) == 0
+
+
+def test_random_completions_draw_uniformly_among_the_allowed_contacts():
+    """From a robot standing long enough to lift any legs, the first contact of 4,000 seeded
+    completions (the paper's policy, any number of legs in swing) is each of the 16 about
+    equally often: within 5 standard deviations of 250."""
+    standing = contact.ContactState.create([1, 1, 1, 1], stance_time=[0.2] * 4)
+    keys = jax.random.split(jax.random.key(7), 4000)
+    first = jax.vmap(lambda k: contact.random_completion(k, standing, 2, 0.08,
+                                                         contact.TimingRules()))(keys)[:, 0]
+    counts = np.bincount(np.asarray(contact.contact_index(first)), minlength=16)
+    assert np.all(np.abs(counts - 250) < 5 * np.sqrt(4000 * (1 / 16) * (15 / 16)))

@@ -3,7 +3,8 @@
 ``data/search_reference_trees.npz`` holds trees of the search as it was before the evaluators
 were split out of it (commit 4615968: the MPC scorer built into ``expand``, the value function
 threaded through ``plan``), for root 3 of ``test_planner.roots`` and key 7; the split must give
-the same trees.
+the same trees, from the same completions (drawn then by a categorical draw a step, which
+:func:`categorical_completion` keeps for this comparison).
 """
 
 import dataclasses
@@ -36,6 +37,21 @@ complete = jax.jit(simulate.complete, static_argnames=("rollouts", "tree_dt", "r
                                                        "max_swing_legs"))
 
 
+def categorical_completion(key, state, length, duration, rules, max_swing_legs=contact.NUM_LEGS):
+    """``contact.random_completion`` as it drew until 2026-12-21 (the reference trees' draw):
+    each step one categorical draw among the allowed contacts, from its own split key."""
+    few = jnp.sum(~jnp.asarray(contact.CONTACTS), axis=1) <= max_swing_legs
+
+    def step(state, key):
+        mask = contact.feasible_contacts(state, rules)
+        mask = jnp.where(jnp.any(mask & few), mask & few, mask)
+        drawn = jnp.asarray(contact.CONTACTS)[jax.random.categorical(
+            key, jnp.where(mask, 0.0, -jnp.inf))]
+        return contact.advance(state, drawn, duration), drawn
+
+    return jax.lax.scan(step, state, jax.random.split(key, length))[1]
+
+
 def scores_of(evaluator, *args):
     """``evaluator(*args)`` as one compiled program."""
     return jax.jit(evaluator)(*args)
@@ -51,12 +67,15 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_the_evaluators_give_the_trees_of_the_search_before_the_split(name):
+def test_the_evaluators_give_the_trees_of_the_search_before_the_split(name, monkeypatch):
     config, params, value_fn = CASES[name]
     params = None if params is None else jnp.float32(params)
-    result = search.plan(jax.random.key(7), roots(1, seed=3)[0], params, config=config,
-                         setup=REFERENCE_SETUP,
-                         evaluator=evaluators.for_planner(config, REFERENCE_SETUP, value_fn))
+    monkeypatch.setattr(contact, "random_completion", categorical_completion)
+    evaluator = evaluators.for_planner(config, REFERENCE_SETUP, value_fn)
+    # A program of its own (traced with the reference's draw, not the planner's cached one).
+    result = jax.jit(lambda key, root, params: search._plan(
+        key, root, params, config=config, setup=REFERENCE_SETUP, evaluator=evaluator))(
+        jax.random.key(7), roots(1, seed=3)[0], params)
     tree = jax.tree.map(np.asarray, result.tree)
     for field in ("parent", "action", "visits", "completion"):
         np.testing.assert_array_equal(getattr(tree, field), REFERENCE[f"{name}.{field}"],
@@ -113,12 +132,12 @@ def test_rollouts_score_each_node_by_its_own_completions():
 
 
 def test_distinct_finds_each_valid_sequence_once_with_its_count():
-    """Against numpy's unique rows, ids in lexicographic order: horizons up to 16 (the rows'
-    sort keys pack seven columns each: 7, 8 and 14 are the keys' edges) and all 16 contact
+    """Against numpy's unique rows, ids in lexicographic order: horizons up to 17 (the rows'
+    sort keys pack eight columns each: 8, 9 and 16 are the keys' edges) and all 16 contact
     indices. 60 rows a call, of which a random number take part (one compile a horizon)."""
     rng = np.random.default_rng(0)
     for trial in range(15):
-        horizon, used = (1, 7, 8, 14, 16)[trial % 5], int(rng.integers(1, 60))
+        horizon, used = (1, 8, 9, 16, 17)[trial % 5], int(rng.integers(1, 60))
         high = 3 if trial % 2 else contact.NUM_CONTACTS
         sequences = rng.integers(0, high, (60, horizon)).astype(np.int32)
         sequences[rng.integers(0, used, used // 2)] = sequences[0]       # repeats
