@@ -97,7 +97,7 @@ class Distinct(NamedTuple):
 
     Attributes:
       first: [R] int32 a row holding each distinct sequence, in the order of their ids (the
-        first ``count`` entries; the rest are other rows, as padding).
+        first ``count`` entries; the rest are row 0, as padding).
       index: [R] int32 the id of each valid row's sequence (a valid row's sequence is
         ``sequences[first[index]]``; invalid rows: any id below ``count``).
       weight: [R] float32 how many valid rows hold each distinct sequence (0 beyond ``count``).
@@ -112,15 +112,15 @@ class Distinct(NamedTuple):
 
 def _sort_keys(sequences: jax.Array) -> list[jax.Array]:
     """The columns of ``sequences`` [R, H] (contact indices, each below ``NUM_CONTACTS``)
-    packed into int32 keys [R], seven columns of 4 bits a key, the first columns the most
-    significant: the keys in order sort the rows lexicographically, with few sort keys."""
+    packed into uint32 keys [R], eight columns of 4 bits a key, the first columns the most
+    significant: the keys in order sort the rows lexicographically (one key up to H = 8)."""
     bits = (contact.NUM_CONTACTS - 1).bit_length()
-    per_key = 31 // bits
+    per_key = 32 // bits
     keys = []
     for start in range(0, sequences.shape[1], per_key):
-        chunk = sequences[:, start:start + per_key].astype(jnp.int32)
-        shifts = bits * jnp.arange(chunk.shape[1] - 1, -1, -1, dtype=jnp.int32)
-        keys.append(jnp.sum(jnp.left_shift(chunk, shifts), axis=1, dtype=jnp.int32))
+        chunk = sequences[:, start:start + per_key].astype(jnp.uint32)
+        shifts = bits * jnp.arange(chunk.shape[1] - 1, -1, -1, dtype=jnp.uint32)
+        keys.append(jnp.sum(jnp.left_shift(chunk, shifts), axis=1, dtype=jnp.uint32))
     return keys
 
 
@@ -131,21 +131,25 @@ def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
     An expansion's random completions repeat: deep nodes leave few steps to draw (from depth
     H − 1 every completion is the same), so its M rollouts hold far fewer distinct schedules
     than M. Solving each once, weighted by how often it was drawn, gives the same mean and
-    minimum as solving all M. Rows are sorted lexicographically (invalid rows last), so
-    equal sequences are adjacent.
+    minimum as solving all M. Rows are sorted lexicographically (one sort, on the packed
+    sequences alone), so equal sequences are adjacent; a run of equal rows is a distinct
+    sequence if one of them is valid, and the ids count those runs in order.
     """
     rows = sequences.shape[0]
-    keys = tuple(reversed(_sort_keys(sequences))) + ((~valid).astype(jnp.int32),)
-    order = jnp.lexsort(keys)
+    order = jnp.lexsort(tuple(reversed(_sort_keys(sequences))))
     ordered, ordered_valid = sequences[order], valid[order]
-    changes = jnp.concatenate([jnp.ones(1, bool), jnp.any(ordered[1:] != ordered[:-1], axis=1)])
-    new = ordered_valid & changes
-    group = jnp.maximum(jnp.cumsum(new) - 1, 0).astype(jnp.int32)
+    starts = jnp.concatenate([jnp.ones(1, bool), jnp.any(ordered[1:] != ordered[:-1], axis=1)])
+    run = jnp.cumsum(starts) - 1                                  # [R] run of each sorted row
+    counted = jax.ops.segment_max(ordered_valid.astype(jnp.int32), run,
+                                  num_segments=rows) > 0          # [R] runs with a valid row
+    run_id = jnp.cumsum(counted) - 1                              # [R] id of each counted run
+    group = jnp.maximum(run_id[run], 0).astype(jnp.int32)         # [R] id of each sorted row
     index = jnp.zeros(rows, jnp.int32).at[order].set(group)
-    first = order[jnp.argsort(~new, stable=True)].astype(jnp.int32)
+    first = jnp.zeros(rows, jnp.int32).at[jnp.where(starts & counted[run], group, rows)].set(
+        order.astype(jnp.int32), mode="drop")
     weight = jax.ops.segment_sum(ordered_valid.astype(jnp.float32),
                                  jnp.where(ordered_valid, group, rows), num_segments=rows)
-    return Distinct(first, index, weight, jnp.sum(new).astype(jnp.int32))
+    return Distinct(first, index, weight, jnp.sum(counted).astype(jnp.int32))
 
 
 def rollout_qps(problem: condensed.Problem, sequences: jax.Array, weights: jax.Array,
@@ -174,7 +178,8 @@ def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequen
     solver = setup.solver if solver is None else solver
     qps = rollout_qps(problem, sequences, weights, setup, tree_dt, shared)
     solution = admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **dataclasses.asdict(solver))
-    tracking = qps.cost(solution.x).astype(jnp.float32)
+    # P̃ = QP.cost(x): the solver's objective at x (computed anyway) plus the constant.
+    tracking = (solution.objective + qps.constant).astype(jnp.float32)
     swing = jax.vmap(lambda s: swing_time_cost(s, root, tree_dt, swing_weight,
                                                reference_swing_time))(sequences)
     return RolloutCosts(tracking + swing, tracking, swing, solution.status)
