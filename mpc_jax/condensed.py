@@ -117,7 +117,8 @@ class Prediction(NamedTuple):
     """Condensed prediction X = free + S ΔU of the states x_1..x_N.
 
     Attributes:
-      free: [N·12] states under the linearisation forces (ΔU = 0).
+      free: [..., N·12] states under the linearisation forces (ΔU = 0); a batch of rollouts
+        sharing S has one row each.
       S: [N·12, N·12] block lower-triangular map from force deviations to states.
     """
 
@@ -229,25 +230,28 @@ def shared_linear_model(reference: jax.Array, feet: jax.Array, forces: jax.Array
     A, B, _ = jax.vmap(lambda x, f, r: _continuous_model(x, f, r, body))(
         states, mean_forces, mean_feet)
 
-    def drift(forces, feet):          # of one rollout: f(x̄_k, ū_k) − A_k x̄_k at its own feet
-        contact = jnp.ones(4, states.dtype)
-        rates = jax.vmap(lambda x, f, r: srb.dynamics(x, f, r, contact, body))(states, forces,
-                                                                              feet)
-        return rates - jnp.einsum("kij,kj->ki", A, states)
-
-    drift = jax.vmap(drift)(forces, feet)
+    # The drift f(x̄_k, ū_k) − A_k x̄_k of each rollout at its own feet, through the contact
+    # wrench (the dynamics are affine in it): c_k = ∫e^{Aτ} (f₀ − A x̄ + W w_b).
     A_d, integral = jax.vmap(lambda a: srb.transition(a, dt))(A)
-    return LinearModel(A_d, integral @ B, jnp.einsum("kij,bkj->bki", integral, drift))
+    free = jax.vmap(lambda x: srb.free_rates(x, body))(states) - jnp.einsum("kij,kj->ki", A,
+                                                                             states)
+    wrench_map = integral @ jax.vmap(lambda x: srb.wrench_rates(x, body))(states)  # [N, 12, 6]
+    wrench = srb.contact_wrench(states[:, 0:3], forces, feet)                        # [B, N, 6]
+    c = (jnp.einsum("kij,kj->ki", integral, free)
+         + jnp.einsum("kij,bkj->bki", wrench_map, wrench))
+    return LinearModel(A_d, integral @ B, c)
 
 
 def free_response(state: jax.Array, model: LinearModel) -> jax.Array:
-    """[N·12] states x_1..x_N of the model under ΔU = 0."""
+    """[..., N·12] states x_1..x_N of the model under ΔU = 0; drifts ``model.c`` [..., N, 12]
+    with leading batch dimensions give one response each (one product per step for all)."""
     def step(x, k):
-        x = model.A[k] @ x + model.c[k]
+        x = x @ model.A[k].T + model.c[..., k, :]
         return x, x
 
-    _, states = jax.lax.scan(step, state, jnp.arange(model.A.shape[0]))
-    return states.reshape(-1)
+    start = jnp.broadcast_to(state, model.c.shape[:-2] + state.shape)
+    _, states = jax.lax.scan(step, start, jnp.arange(model.A.shape[0]))     # [N, ..., 12]
+    return jnp.moveaxis(states, 0, -2).reshape(model.c.shape[:-2] + (-1,))
 
 
 def control_matrix(model: LinearModel) -> jax.Array:
@@ -264,7 +268,8 @@ def control_matrix(model: LinearModel) -> jax.Array:
 
 
 def condense(state: jax.Array, model: LinearModel) -> Prediction:
-    """Eliminates the states: X = free + S ΔU."""
+    """Eliminates the states: X = free + S ΔU (one free response per drift of ``model.c``
+    [..., N, 12])."""
     return Prediction(free_response(state, model), control_matrix(model))
 
 
@@ -302,15 +307,15 @@ def cost_matrix(prediction: Prediction, config: MPCConfig) -> jax.Array:
 
 def cost_vector(prediction: Prediction, state: jax.Array, reference: jax.Array,
                 config: MPCConfig) -> tuple[jax.Array, jax.Array]:
-    """(q [n], constant []) of P̃ = 1/2 ΔUᵀPΔU + qᵀΔU + constant, ΔU = U − U_ref, for a
-    prediction linearised about the force reference U_ref."""
+    """(q [..., n], constant [...]) of P̃ = 1/2 ΔUᵀPΔU + qᵀΔU + constant, ΔU = U − U_ref, for a
+    prediction linearised about the force reference U_ref (free responses [..., N·12])."""
     h = config.dt
     weights = config.state_weights.astype(state.dtype)
     q_bar = jnp.tile(weights, reference.shape[0] - 1)
     error = prediction.free - reference[1:].reshape(-1)
-    q = 2.0 * h * (prediction.S.T @ (q_bar * error))
+    q = 2.0 * h * ((q_bar * error) @ prediction.S)
     error0 = state - reference[0]
-    constant = h * (q_bar @ error**2 + weights @ error0**2)
+    constant = h * (jnp.sum(q_bar * error**2, axis=-1) + weights @ error0**2)
     return q, constant
 
 
@@ -419,13 +424,8 @@ def build_shared_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
                                              ground_height))(schedules)
     forces = jax.vmap(lambda s: force_reference(s, body))(schedules).astype(dtype)
     model = shared_linear_model(problem.reference, feet, forces, body, config.dt, weights)
-    S = control_matrix(model)
-
-    def rollout_cost(c):
-        free = free_response(problem.state, model._replace(c=c))
-        return cost_vector(Prediction(free, S), problem.state, problem.reference, config)
-
-    q, constant = jax.vmap(rollout_cost)(model.c)
+    prediction = condense(problem.state, model)            # B free responses, one S
+    q, constant = cost_vector(prediction, problem.state, problem.reference, config)
     A, l, u = friction_constraints(schedules, body, config)
-    return QP(cost_matrix(Prediction(None, S), config), q, A, l, u, constant,
+    return QP(cost_matrix(prediction, config), q, A, l, u, constant,
               forces.reshape(forces.shape[0], -1))

@@ -79,9 +79,48 @@ def euler_rate_matrix(euler: jax.Array) -> jax.Array:
     ])
 
 
+def contact_wrench(position: jax.Array, forces: jax.Array, feet: jax.Array) -> jax.Array:
+    """[..., 6] the net contact force Σ f_i and its moment about the CoM Σ (p_i − p_c) × f_i,
+    world frame, of forces [..., 4, 3] at feet [..., 4, 3] (``position`` [..., 3] broadcasts
+    over the leading dimensions).
+
+    Written component by component, the sums over the four legs as additions: under a batch
+    of rollouts, XLA:CPU runs ``jnp.cross`` (a concatenation) and sums over an axis of four
+    (reductions) several times slower than element-wise work.
+    """
+    r = feet - position[..., None, :]
+
+    def legs(x):                                              # [..., 4] → [...]
+        return x[..., 0] + x[..., 1] + x[..., 2] + x[..., 3]
+
+    (rx, ry, rz), (fx, fy, fz) = (jnp.moveaxis(r, -1, 0), jnp.moveaxis(forces, -1, 0))
+    return jnp.stack([legs(fx), legs(fy), legs(fz), legs(ry * fz - rz * fy),
+                      legs(rz * fx - rx * fz), legs(rx * fy - ry * fx)], axis=-1)
+
+
+def free_rates(state: jax.Array, body: RigidBody) -> jax.Array:
+    """[12] ẋ without contact forces: ṗ_c = v_c, v̇_c = g, Φ̇ = E'⁻¹ω^b, ω̇^b = −I⁻¹(ω^b × Iω^b)."""
+    velocity, euler, omega = state[3:6], state[6:9], state[9:12]
+    inertia = body.inertia.astype(state.dtype)
+    gravity = jnp.array([0.0, 0.0, -1.0], state.dtype) * body.gravity
+    return jnp.concatenate([velocity, gravity, euler_rate_matrix(euler) @ omega,
+                            -jnp.linalg.solve(inertia, jnp.cross(omega, inertia @ omega))])
+
+
+def wrench_rates(state: jax.Array, body: RigidBody) -> jax.Array:
+    """[12, 6] ∂ẋ/∂w of the contact wrench w (:func:`contact_wrench`): v̇_c += F/m,
+    ω̇^b += I⁻¹ Rᵀ(Φ) τ."""
+    dtype = state.dtype
+    inertia = body.inertia.astype(dtype)
+    rates = jnp.zeros((STATE_SIZE, 6), dtype).at[3:6, 0:3].set(jnp.eye(3, dtype=dtype)
+                                                               / body.mass)
+    return rates.at[9:12, 3:6].set(jnp.linalg.solve(inertia, rotation_matrix(state[6:9]).T))
+
+
 def dynamics(state: jax.Array, forces: jax.Array, feet: jax.Array, contact: jax.Array,
              body: RigidBody) -> jax.Array:
-    """The continuous SRB dynamics ẋ = f(x, u) of Eq. 2.
+    """The continuous SRB dynamics ẋ = f(x, u) of Eq. 2, affine in the contact wrench:
+    f = :func:`free_rates` + :func:`wrench_rates` · :func:`contact_wrench`.
 
     Args:
       state: [12] x.
@@ -93,17 +132,9 @@ def dynamics(state: jax.Array, forces: jax.Array, feet: jax.Array, contact: jax.
     Returns:
       [12] ẋ.
     """
-    position, velocity, euler, omega = state[0:3], state[3:6], state[6:9], state[9:12]
     forces = forces.reshape(4, 3) * jnp.asarray(contact, state.dtype)[:, None]
-    gravity = jnp.array([0.0, 0.0, -1.0], state.dtype) * body.gravity
-    acceleration = jnp.sum(forces, axis=0) / body.mass + gravity
-    torque_world = jnp.sum(jnp.cross(feet - position, forces), axis=0)
-    torque_body = rotation_matrix(euler).T @ torque_world
-    inertia = body.inertia.astype(state.dtype)
-    angular_acceleration = jnp.linalg.solve(
-        inertia, torque_body - jnp.cross(omega, inertia @ omega))
-    return jnp.concatenate([velocity, acceleration, euler_rate_matrix(euler) @ omega,
-                            angular_acceleration])
+    return (free_rates(state, body)
+            + wrench_rates(state, body) @ contact_wrench(state[0:3], forces, feet))
 
 
 def linearize(state: jax.Array, forces: jax.Array, feet: jax.Array,
