@@ -108,11 +108,22 @@ def uniform_choice(u: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.argmax(running > rank[..., None], axis=-1).astype(jnp.int32)
 
 
+def policy_contacts(state: ContactState, rules: TimingRules,
+                    max_swing_legs: int = NUM_LEGS) -> jax.Array:
+    """[16] bool: the contacts a random completion draws among from ``state``: the feasible
+    ones with at most ``max_swing_legs`` legs in swing, or all feasible ones where none has
+    so few."""
+    mask = feasible_contacts(state, rules)
+    few = mask & (jnp.sum(~jnp.asarray(CONTACTS), axis=1) <= max_swing_legs)
+    return jnp.where(jnp.any(few), few, mask)
+
+
 def random_completion(key: jax.Array, state: ContactState, length: int, duration: float,
                       rules: TimingRules, max_swing_legs: int = NUM_LEGS) -> jax.Array:
     """A random continuation of ``length`` contacts, each drawn uniformly among the feasible ones
     with at most ``max_swing_legs`` legs in swing (among all feasible ones where the timing
-    rules leave none with so few: the continuation always obeys ``rules``).
+    rules leave none with so few: :func:`policy_contacts`; the continuation always obeys
+    ``rules``).
 
     One uniform number a step (:func:`uniform_choice`), all drawn at once: the search draws
     16·M completions an expansion, and a categorical draw (16 Gumbel numbers a step, each a
@@ -121,11 +132,8 @@ def random_completion(key: jax.Array, state: ContactState, length: int, duration
     Returns:
       [length, 4] bool contacts (each held for ``duration``).
     """
-    few = jnp.sum(~jnp.asarray(CONTACTS), axis=1) <= max_swing_legs
-
     def step(state, u):
-        mask = feasible_contacts(state, rules)
-        mask = jnp.where(jnp.any(mask & few), mask & few, mask)
+        mask = policy_contacts(state, rules, max_swing_legs)
         contact = jnp.asarray(CONTACTS)[uniform_choice(u, mask)]
         return advance(state, contact, duration), contact
 

@@ -231,13 +231,14 @@ def shared_linear_model(reference: jax.Array, feet: jax.Array, forces: jax.Array
         states, mean_forces, mean_feet)
 
     # The drift f(x̄_k, ū_k) − A_k x̄_k of each rollout at its own feet, through the contact
-    # wrench (the dynamics are affine in it): c_k = ∫e^{Aτ} (f₀ − A x̄ + W w_b).
+    # wrench (the dynamics are affine in it): c_k = ∫e^{Aτ} (f₀ − A x̄ + W w_b), f₀ the
+    # rates without contact forces.
     A_d, integral = jax.vmap(lambda a: srb.transition(a, dt))(A)
-    free = jax.vmap(lambda x: srb.free_rates(x, body))(states) - jnp.einsum("kij,kj->ki", A,
-                                                                             states)
+    unforced = (jax.vmap(lambda x: srb.free_rates(x, body))(states)
+                - jnp.einsum("kij,kj->ki", A, states))                              # [N, 12]
     wrench_map = integral @ jax.vmap(lambda x: srb.wrench_rates(x, body))(states)  # [N, 12, 6]
     wrench = srb.contact_wrench(states[:, 0:3], forces, feet)                        # [B, N, 6]
-    c = (jnp.einsum("kij,kj->ki", integral, free)
+    c = (jnp.einsum("kij,kj->ki", integral, unforced)
          + jnp.einsum("kij,bkj->bki", wrench_map, wrench))
     return LinearModel(A_d, integral @ B, c)
 

@@ -40,11 +40,8 @@ complete = jax.jit(simulate.complete, static_argnames=("rollouts", "tree_dt", "r
 def categorical_completion(key, state, length, duration, rules, max_swing_legs=contact.NUM_LEGS):
     """``contact.random_completion`` as it drew until 2026-12-21 (the reference trees' draw):
     each step one categorical draw among the allowed contacts, from its own split key."""
-    few = jnp.sum(~jnp.asarray(contact.CONTACTS), axis=1) <= max_swing_legs
-
     def step(state, key):
-        mask = contact.feasible_contacts(state, rules)
-        mask = jnp.where(jnp.any(mask & few), mask & few, mask)
+        mask = contact.policy_contacts(state, rules, max_swing_legs)
         drawn = jnp.asarray(contact.CONTACTS)[jax.random.categorical(
             key, jnp.where(mask, 0.0, -jnp.inf))]
         return contact.advance(state, drawn, duration), drawn
