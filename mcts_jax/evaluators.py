@@ -162,7 +162,8 @@ class Rollouts:
                 costs = simulate.rollout_costs(
                     root.problem, root.timers, rows[unique.first[:size]], unique.weight[:size],
                     self.setup, config.tree_dt, config.swing_weight,
-                    config.reference_swing_time, solver, config.rollout_model == "shared")
+                    config.reference_swing_time, solver, config.rollout_model == "shared",
+                    root.prediction)
                 return costs.total[jnp.minimum(unique.index, size - 1)]
             return run
 

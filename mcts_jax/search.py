@@ -188,10 +188,23 @@ class Root(NamedTuple):
     Attributes:
       problem: the MPC problem now (state, reference over the horizon, contact, feet).
       timers: the measured contact state and swing/stance timers.
+      prediction: the problem's states as an affine function of the contact wrenches
+        (``condensed.wrench_prediction``), from which every rollout's QP is built; it does not
+        depend on the node, so the planner computes it once per plan (:func:`with_prediction`)
+        where it is None.
     """
 
     problem: condensed.Problem
     timers: contact.ContactState
+    prediction: condensed.WrenchPrediction | None = None
+
+
+def with_prediction(root: Root, setup: MPCSetup) -> Root:
+    """``root`` with its ``prediction`` (computed where it is None)."""
+    if root.prediction is not None:
+        return root
+    return root._replace(prediction=condensed.wrench_prediction(root.problem, setup.robot,
+                                                                setup.mpc))
 
 
 class PlanResult(NamedTuple):
@@ -538,6 +551,7 @@ def plan(key: jax.Array, root: Root, params: Any = None, *, config: PlannerConfi
 def _plan(key: jax.Array, root: Root, params: Any, *, config: PlannerConfig,
           setup: MPCSetup, evaluator: evaluators.Evaluator) -> PlanResult:
     """``plan`` with its evaluator given (jitted as ``_plan_jit``)."""
+    root = with_prediction(root, setup)
     search = _search(_start(key, root, config), root, params, config.max_expansions,
                      config=config, evaluator=evaluator)
     return _result(search, config, setup)
@@ -547,6 +561,7 @@ _plan_jit = jax.jit(_plan, static_argnames=("config", "setup", "evaluator"))
 _start_jit = jax.jit(_start, static_argnames=("config",))
 _search_jit = jax.jit(_search, static_argnames=("config", "evaluator"))
 _result_jit = jax.jit(_result, static_argnames=("config", "setup"))
+_with_prediction_jit = jax.jit(with_prediction, static_argnames=("setup",))
 
 
 def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
@@ -573,6 +588,7 @@ def plan_with_budget(key: jax.Array, root: Root, params: Any = None, *,
     """
     evaluator = _checked(root, config, setup, evaluator)
     start = clock()
+    root = _with_prediction_jit(root, setup=setup)
     search = _start_jit(key, root, config=config)
     phases = [(evaluator, budget if late_evaluator is None else late_after * budget)]
     if late_evaluator is not None:

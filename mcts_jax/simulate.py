@@ -153,30 +153,35 @@ def distinct(sequences: jax.Array, valid: jax.Array) -> Distinct:
 
 
 def rollout_qps(problem: condensed.Problem, sequences: jax.Array, weights: jax.Array,
-                setup: MPCSetup, tree_dt: float, shared: bool = True) -> condensed.QP:
+                setup: MPCSetup, tree_dt: float, shared: bool = True,
+                prediction: condensed.WrenchPrediction | None = None) -> condensed.QP:
     """The MPC QPs of complete sequences [B, H] (contact indices, one per tree step): sharing P
     and A (``condensed.build_shared_qps``, ``weights`` [B] shaping the shared model) or each
-    its own (``condensed.build_exact_qps``)."""
+    its own (``condensed.build_exact_qps``); ``prediction``: the problem's
+    ``condensed.wrench_prediction`` (computed here where None)."""
     schedules = contact.to_schedule(jnp.asarray(contact.CONTACTS)[sequences], tree_dt,
                                     setup.mpc.dt)
     if shared:
         return condensed.build_shared_qps(problem, schedules, setup.robot, setup.mpc,
-                                          weights=weights)
-    return condensed.build_exact_qps(problem, schedules, setup.robot, setup.mpc)
+                                          weights=weights, prediction=prediction)
+    return condensed.build_exact_qps(problem, schedules, setup.robot, setup.mpc,
+                                     prediction=prediction)
 
 
 def rollout_costs(problem: condensed.Problem, root: contact.ContactState, sequences: jax.Array,
                   weights: jax.Array, setup: MPCSetup, tree_dt: float, swing_weight: float,
                   reference_swing_time: float, solver: admm.Settings | None = None,
-                  shared: bool = True) -> RolloutCosts:
+                  shared: bool = True,
+                  prediction: condensed.WrenchPrediction | None = None) -> RolloutCosts:
     """Scores complete sequences [B, H] by one batched QP solve + swing-time cost.
 
     ``shared``: the rollouts share P and A (one factorisation; the moment arms of the batch's
     mean stance feet), or each has its exact QP (one factorisation per rollout).
     ``weights`` [B] say which rollouts count (0: padding, ignored by the shared model).
+    ``prediction``: the problem's ``condensed.wrench_prediction`` (computed here where None).
     """
     solver = setup.solver if solver is None else solver
-    qps = rollout_qps(problem, sequences, weights, setup, tree_dt, shared)
+    qps = rollout_qps(problem, sequences, weights, setup, tree_dt, shared, prediction)
     solution = admm.solve(qps.P, qps.q, qps.A, qps.l, qps.u, **dataclasses.asdict(solver))
     # P̃ = QP.cost(x): the solver's objective at x (computed anyway) plus the constant.
     tracking = (solution.objective + qps.constant).astype(jnp.float32)

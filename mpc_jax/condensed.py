@@ -21,7 +21,10 @@ gets zero force) on U = U_ref + ΔU — a block-diagonal A of N·4 blocks of 5×
 Linearisation point of step k: the reference state, the force reference u_ref,k (so the total
 force is m·g whatever the schedule), and the feet positions of the schedule (feet that touch
 down move to their foothold, see ``mpc_jax.footholds``); the moment of the contact forces is
-taken at the reference pose (:func:`linear_model`). :func:`build_qp` is exact for one schedule.
+taken at the reference pose (:func:`linear_model`). The states are then affine in the contact
+wrench sequence (net force and moment a step) with maps that do not depend on the schedule
+(:func:`wrench_prediction`, once per problem); a schedule's forces enter through its wrenches
+at its feet (:func:`force_prediction`). :func:`build_qp` is exact for one schedule.
 :func:`build_shared_qps` builds a batch of rollouts that share P and A (one factorisation for the
 whole batch): their response to the force deviations uses the batch's mean
 stance-foot positions, everything else (drift, bounds, force reference) is per rollout. Its cost
@@ -101,11 +104,12 @@ class MPCConfig:
 
 
 class LinearModel(NamedTuple):
-    """The discrete linear model along the horizon, in force deviations Δu_k = u_k − ū_k from
-    the linearisation forces: x_{k+1} = A_k x_k + B_k Δu_k + c_k.
+    """The discrete linear model along the horizon, x_{k+1} = A_k x_k + B_k v_k + c_k, in inputs
+    v_k: force deviations Δu_k = u_k − ū_k from the linearisation forces (:func:`linear_model`)
+    or contact wrenches (:func:`wrench_prediction`).
 
     Attributes:
-      A: [N, 12, 12], B: [N, 12, 12], c: [N, 12].
+      A: [N, 12, 12], B: [N, 12, p] (p inputs a step), c: [N, 12].
     """
 
     A: jax.Array
@@ -119,11 +123,31 @@ class Prediction(NamedTuple):
     Attributes:
       free: [..., N·12] states under the linearisation forces (ΔU = 0); a batch of rollouts
         sharing S has one row each.
-      S: [N·12, N·12] block lower-triangular map from force deviations to states.
+      S: [N·12, N·p] block lower-triangular map from the inputs (force deviations: p = 12) to
+        the states.
     """
 
     free: jax.Array
     S: jax.Array
+
+
+class WrenchPrediction(NamedTuple):
+    """The states x_1..x_N as an affine function of the contact wrenches, X = free + response·W.
+
+    W = [w_0 … w_{N−1}] holds at each step the net contact force and its moment about the
+    reference CoM (world frame, ``srb.contact_wrench``): the SRB dynamics are affine in it. With
+    the model linearised about the reference at zero contact force (:func:`linear_model`) this
+    depends on the problem's state, reference and mass properties only, not on the contact
+    schedule, the feet or the forces: a planner computes it once per plan and builds every
+    rollout's QP from it (:func:`build_shared_qps`).
+
+    Attributes:
+      free: [N·12] the states without contact forces.
+      response: [N·12, N·6] ∂X/∂W, block lower-triangular.
+    """
+
+    free: jax.Array
+    response: jax.Array
 
 
 class QP(NamedTuple):
@@ -197,50 +221,48 @@ def linear_model(reference: jax.Array, feet: jax.Array, forces: jax.Array,
     return LinearModel(A_d, integral @ B, jnp.einsum("kij,kj->ki", integral, drift))
 
 
-def shared_linear_model(reference: jax.Array, feet: jax.Array, forces: jax.Array,
-                        body: srb.RigidBody, dt: float,
-                        weights: jax.Array | None = None) -> LinearModel:
-    """One (A, B) for a batch of rollouts, with each rollout's own drift c.
+@full_precision
+def wrench_prediction(problem: Problem, robot: RobotParams, config: MPCConfig) -> WrenchPrediction:
+    """The :class:`WrenchPrediction` of a problem over its reference's horizon N.
 
-    A does not depend on the rollout (see :func:`linear_model`). B is taken at the batch's mean
-    stance-foot positions; the drift of rollout b is exact at its own feet and force reference,
-    so each rollout's response to its reference forces is exact, and only its response to the
-    force deviations uses the shared moment arms.
-
-    Args:
-      reference: [N + 1, 12]; feet: [B, N, 4, 3]; forces: [B, N, 4, 3] (the force references).
-      weights: [B] optional weights of the rollouts in the means (0: ignored).
-
-    Returns:
-      A LinearModel with A, B [N, 12, 12] and c [B, N, 12].
-    """
-    states = reference[:feet.shape[1]]
-    weights = (jnp.ones(feet.shape[:1], feet.dtype) if weights is None
-               else weights.astype(feet.dtype))
-
-    def total(x):             # Σ_b weight_b x_b, as a product with the weights (a GEMV)
-        return jnp.tensordot(weights, x, axes=1)
-
-    stance = (forces[..., 2:3] > 0).astype(feet.dtype)                  # [B, N, 4, 1]
-    count = total(stance)
-    weight_sum = jnp.maximum(jnp.sum(weights), 1e-9)
-    mean_feet = jnp.where(count > 0, total(stance * feet) / jnp.maximum(count, 1e-9),
-                          total(feet) / weight_sum)
-    mean_forces = total(forces) / weight_sum
-    A, B, _ = jax.vmap(lambda x, f, r: _continuous_model(x, f, r, body))(
-        states, mean_forces, mean_feet)
-
-    # The drift f(x̄_k, ū_k) − A_k x̄_k of each rollout at its own feet, through the contact
-    # wrench (the dynamics are affine in it): c_k = ∫e^{Aτ} (f₀ − A x̄ + W w_b), f₀ the
-    # rates without contact forces.
-    A_d, integral = jax.vmap(lambda a: srb.transition(a, dt))(A)
+    Step k is linearised as :func:`linear_model` does: A_k is the state Jacobian at the
+    reference state x̄_k with zero contact force, the drift is that of the rates without contact
+    forces f₀, f₀(x̄_k) − A_k x̄_k, and the wrench enters through ∂ẋ/∂w at x̄_k; each step is
+    discretised (zero-order hold) and the horizon condensed (:func:`condense`)."""
+    body = problem.rigid_body(robot)
+    states = problem.reference[:-1]
+    A = jax.vmap(jax.jacfwd(lambda x: srb.free_rates(x, body)))(states)
+    A_d, integral = jax.vmap(lambda a: srb.transition(a, config.dt))(A)
     unforced = (jax.vmap(lambda x: srb.free_rates(x, body))(states)
                 - jnp.einsum("kij,kj->ki", A, states))                              # [N, 12]
     wrench_map = integral @ jax.vmap(lambda x: srb.wrench_rates(x, body))(states)  # [N, 12, 6]
-    wrench = srb.contact_wrench(states[:, 0:3], forces, feet)                        # [B, N, 6]
-    c = (jnp.einsum("kij,kj->ki", integral, unforced)
-         + jnp.einsum("kij,bkj->bki", wrench_map, wrench))
-    return LinearModel(A_d, integral @ B, c)
+    model = LinearModel(A_d, wrench_map, jnp.einsum("kij,kj->ki", integral, unforced))
+    return WrenchPrediction(*condense(problem.state, model))
+
+
+def wrench_jacobian(positions: jax.Array, feet: jax.Array) -> jax.Array:
+    """[..., N, 6, 12] ∂w_k/∂u_k of the contact wrench (:func:`srb.contact_wrench`, linear in
+    the forces) for forces at ``feet`` [..., N, 4, 3], about the CoM ``positions`` [N, 3]."""
+    def step(position, step_feet):
+        forces = jnp.zeros_like(step_feet)
+        return jax.jacfwd(srb.contact_wrench, argnums=1)(position, forces, step_feet).reshape(
+            6, srb.CONTROL_SIZE)
+    return jnp.vectorize(step, signature="(3),(4,3)->(6,12)")(positions, feet)
+
+
+def force_prediction(prediction: WrenchPrediction, wrench: jax.Array,
+                     jacobian: jax.Array) -> Prediction:
+    """The force-space :class:`Prediction` of the wrench-space one: X = free + S ΔU with
+
+    free = prediction.free + response · W_ref (W_ref [..., N, 6], the wrenches of the force
+    references: one free response per leading index) and S = response · blockdiag(∂w_k/∂u_k)
+    (``jacobian`` [N, 6, 12] of :func:`wrench_jacobian`, one S)."""
+    horizon = jacobian.shape[-3]
+    blocks = prediction.response.reshape(horizon, srb.STATE_SIZE, horizon, 6)
+    S = jnp.einsum("kajs,jsc->kajc", blocks, jacobian).reshape(
+        horizon * srb.STATE_SIZE, horizon * srb.CONTROL_SIZE)
+    free = prediction.free + wrench.reshape(wrench.shape[:-2] + (-1,)) @ prediction.response.T
+    return Prediction(free, S)
 
 
 def free_response(state: jax.Array, model: LinearModel) -> jax.Array:
@@ -378,21 +400,27 @@ class Problem(NamedTuple):
 
 @full_precision
 def build_qp(problem: Problem, schedule: jax.Array, robot: RobotParams,
-             config: MPCConfig, ground_height: jax.Array | float = 0.0) -> QP:
-    """The exact condensed QP of one contact schedule [N, 4]."""
+             config: MPCConfig, ground_height: jax.Array | float = 0.0,
+             prediction: WrenchPrediction | None = None) -> QP:
+    """The exact condensed QP of one contact schedule [N, 4] (``prediction``: the problem's
+    :func:`wrench_prediction`, computed here where None)."""
+    if prediction is None:
+        prediction = wrench_prediction(problem, robot, config)
     body = problem.rigid_body(robot)
     feet = foot_positions(schedule, problem.contact, problem.feet, problem.state,
                           problem.reference, robot, config.foothold, ground_height)
     forces = force_reference(schedule, body).astype(problem.state.dtype)
-    model = linear_model(problem.reference, feet, forces, body, config.dt)
-    prediction = condense(problem.state, model)
-    q, constant = cost_vector(prediction, problem.state, problem.reference, config)
+    positions = problem.reference[:-1, 0:3]
+    predicted = force_prediction(prediction, srb.contact_wrench(positions, forces, feet),
+                                 wrench_jacobian(positions, feet))
+    q, constant = cost_vector(predicted, problem.state, problem.reference, config)
     A, l, u = friction_constraints(schedule, body, config)
-    return QP(cost_matrix(prediction, config), q, A, l, u, constant, forces.reshape(-1))
+    return QP(cost_matrix(predicted, config), q, A, l, u, constant, forces.reshape(-1))
 
 
 def build_exact_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
-                    config: MPCConfig, ground_height: jax.Array | float = 0.0) -> QP:
+                    config: MPCConfig, ground_height: jax.Array | float = 0.0,
+                    prediction: WrenchPrediction | None = None) -> QP:
     """The exact QPs (:func:`build_qp`) of a batch of schedules [B, N, 4] from one problem.
 
     Returns:
@@ -400,33 +428,52 @@ def build_exact_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
       schedule), l and u [B, m], constant [B], offset [B, n]: ``admm.solve`` solves it in
       batched mode, each QP with its own factorisation.
     """
-    qps = jax.vmap(lambda s: build_qp(problem, s, robot, config, ground_height))(schedules)
+    if prediction is None:
+        prediction = wrench_prediction(problem, robot, config)
+    qps = jax.vmap(lambda s: build_qp(problem, s, robot, config, ground_height,
+                                      prediction))(schedules)
     return qps._replace(A=BlockDiagonal(qps.A.blocks[0]))
 
 
 @full_precision
 def build_shared_qps(problem: Problem, schedules: jax.Array, robot: RobotParams,
                      config: MPCConfig, ground_height: jax.Array | float = 0.0,
-                     weights: jax.Array | None = None) -> QP:
+                     weights: jax.Array | None = None,
+                     prediction: WrenchPrediction | None = None) -> QP:
     """QPs of a batch of schedules [B, N, 4] from one problem, sharing P and A.
 
-    See :func:`shared_linear_model`: each rollout's response to its own force reference is
-    exact; the response to force deviations uses B of the batch's mean stance-foot positions.
-    q (own drift), l and u (own contacts) and the constant stay per rollout. ``weights`` [B]
-    weigh the rollouts in the shared means (0: the rollout does not shape the shared model).
+    Each rollout's response to its own force reference is exact (its free response is that of
+    its reference forces' wrenches at its own feet); the response to force deviations, S, uses
+    the moment arms of the batch's mean stance-foot positions at every step (of all its feet
+    where no rollout has a foot in stance). q (own free response), l and u (own contacts) and
+    the constant stay per rollout. ``weights`` [B] weigh the rollouts in the shared means (0:
+    the rollout does not shape the shared model). ``prediction``: the problem's
+    :func:`wrench_prediction` (computed here where None).
 
     Returns:
       A QP with P [n, n], A shared, q [B, n], l and u [B, m], constant [B], offset [B, n].
     """
+    if prediction is None:
+        prediction = wrench_prediction(problem, robot, config)
     body = problem.rigid_body(robot)
     dtype = problem.state.dtype
     feet = jax.vmap(lambda s: foot_positions(s, problem.contact, problem.feet, problem.state,
                                              problem.reference, robot, config.foothold,
-                                             ground_height))(schedules)
+                                             ground_height))(schedules)      # [B, N, 4, 3]
     forces = jax.vmap(lambda s: force_reference(s, body))(schedules).astype(dtype)
-    model = shared_linear_model(problem.reference, feet, forces, body, config.dt, weights)
-    prediction = condense(problem.state, model)            # B free responses, one S
-    q, constant = cost_vector(prediction, problem.state, problem.reference, config)
+    weights = (jnp.ones(feet.shape[:1], dtype) if weights is None else weights.astype(dtype))
+
+    def total(x):             # Σ_b weight_b x_b, as a product with the weights (a GEMV)
+        return jnp.tensordot(weights, x, axes=1)
+
+    stance = (forces[..., 2:3] > 0).astype(dtype)                       # [B, N, 4, 1]
+    count = total(stance)
+    mean_feet = jnp.where(count > 0, total(stance * feet) / jnp.maximum(count, 1e-9),
+                          total(feet) / jnp.maximum(jnp.sum(weights), 1e-9))
+    positions = problem.reference[:-1, 0:3]
+    predicted = force_prediction(prediction, srb.contact_wrench(positions, forces, feet),
+                                 wrench_jacobian(positions, mean_feet))  # B free responses, one S
+    q, constant = cost_vector(predicted, problem.state, problem.reference, config)
     A, l, u = friction_constraints(schedules, body, config)
-    return QP(cost_matrix(prediction, config), q, A, l, u, constant,
+    return QP(cost_matrix(predicted, config), q, A, l, u, constant,
               forces.reshape(forces.shape[0], -1))

@@ -60,6 +60,30 @@ def test_tracking_cost_of_the_rollout_equals_the_qp_objective():
                 assert float(qp.cost(delta)) == pytest.approx(float(direct), rel=1e-9)
 
 
+def test_wrench_prediction_equals_the_condensed_per_step_model():
+    """free and S through the wrenches (one prediction per problem) against the per-step
+    Jacobians of the full dynamics at each schedule's feet, every state component."""
+    rng = np.random.default_rng(6)
+    with jax.enable_x64(True):
+        body = srb.RigidBody.from_robot(ROBOT)
+        for _ in range(3):
+            problem, _ = random_problem(rng)
+            prediction = condensed.wrench_prediction(problem, ROBOT, CONFIG)
+            for schedule in jnp.asarray(rng.random((3, CONFIG.horizon, 4)) < 0.6):
+                feet = footholds.foot_positions(schedule, problem.contact, problem.feet,
+                                                problem.state, problem.reference, ROBOT,
+                                                CONFIG.foothold)
+                forces = condensed.force_reference(schedule, body)
+                expected = condensed.condense(problem.state, condensed.linear_model(
+                    problem.reference, feet, forces, body, CONFIG.dt))
+                positions = problem.reference[:-1, 0:3]
+                got = condensed.force_prediction(
+                    prediction, srb.contact_wrench(positions, forces, feet),
+                    condensed.wrench_jacobian(positions, feet))
+                np.testing.assert_allclose(got.free, expected.free, rtol=1e-10, atol=1e-10)
+                np.testing.assert_allclose(got.S, expected.S, rtol=1e-10, atol=1e-12)
+
+
 def test_solution_gives_swing_feet_no_force_and_stays_in_the_friction_pyramid():
     rng = np.random.default_rng(1)
     with jax.enable_x64(True):
