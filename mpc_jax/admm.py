@@ -338,9 +338,10 @@ def _canonicalise(P, q, A, l, u, warm_start):
         P = first(P, (n, n))
         a_data = (last if blocked else first)(a_data, a_data.shape[-core:])
     A = BlockDiagonal(a_data) if blocked else a_data
-    x0 = jnp.zeros((n, batch), dtype)
-    y0 = jnp.zeros((m, batch), dtype)
+    x0 = y0 = None                       # a cold start
     if warm_start is not None:
+        x0 = jnp.zeros((n, batch), dtype)
+        y0 = jnp.zeros((m, batch), dtype)
         if not isinstance(warm_start, (tuple, list)) or len(warm_start) != 2:
             raise ValueError("warm_start must be a pair (x, y); y may be None")
         for name, w, size in (("x", warm_start[0], n), ("y", warm_start[1], m)):
@@ -563,6 +564,7 @@ class _Norms(NamedTuple):
     q_dx: jax.Array          # qᵀδx
     in_cone: jax.Array       # 1 where Aδx/E lies in the recession cone of [l, u], else 0
     p_dx: jax.Array          # ‖Pδx/D‖∞ (inf where no problem of the batch needs it)
+    objective: jax.Array     # 1/2 xᵀPx + qᵀx of the scaled problem (c × the unscaled one)
 
 
 class _Check(NamedTuple):
@@ -637,9 +639,10 @@ def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
                             lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm)
     p_dx = _unless_needed(_dual_candidate(dx_norm, q_dx, in_cone, c, settings),
                           lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm)
+    objective = jnp.sum(0.5 * after.x * Px + bounds.q * after.x, axis=0)
     return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
                   _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
-                  _inf(Aty), dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx)
+                  _inf(Aty), dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx, objective)
 
 
 def _check(norms: _Norms, bounds, c, settings) -> _Check:
@@ -662,9 +665,9 @@ def _check(norms: _Norms, bounds, c, settings) -> _Check:
                   dual_infeasible)
 
 
-def _objective(data, bounds, x):
-    """[B] 1/2 xᵀPx + qᵀx of the unscaled problem at the scaled x."""
-    return jnp.sum(0.5 * x * _matmul(data.P, x) + bounds.q * x, axis=0) / data.scaling.c
+def _scaled_objective(data, bounds, x):
+    """[B] 1/2 xᵀP̄x + q̄ᵀx of the scaled problem at x (c × the unscaled objective)."""
+    return jnp.sum(0.5 * x * _matmul(data.P, x) + bounds.q * x, axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -680,6 +683,7 @@ class _Loop(NamedTuple):
     count: jax.Array       # [] iterations run by the loop
     prim_res: jax.Array    # [B] unscaled residuals of the last check of each problem's iterate
     dual_res: jax.Array    # [B]
+    objective: jax.Array   # [B] scaled objective of each problem's iterate (its last check's)
 
 
 class _Problem(NamedTuple):
@@ -813,18 +817,20 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
                            jnp.where(chk.primal_infeasible, Status.PRIMAL_INFEASIBLE,
                                      jnp.where(chk.dual_infeasible, Status.DUAL_INFEASIBLE, -1)))
         status = jnp.where(running, status, loop.status).astype(jnp.int32)
-        prim_res, dual_res = _masked(running, (chk.prim_res, chk.dual_res),
-                                     (loop.prim_res, loop.dual_res))
+        prim_res, dual_res, objective = _masked(
+            running, (chk.prim_res, chk.dual_res, norms.objective),
+            (loop.prim_res, loop.dual_res, loop.objective))
         if not settings.adaptive_rho:
             return _Loop(it, loop.rho, loop.kkt_inv, status, iterations, count, prim_res,
-                         dual_res)
+                         dual_res, objective)
         # No ρ update after the last iteration: its factorisation would never be used.
         due = ((count % settings.adaptive_rho_interval == 0) & (count < settings.max_iter)
                & jnp.any(status < 0))
         rho, kkt_inv, it, status = jax.lax.cond(
             due, lambda: adapt_rho(loop, it, chk, status, rho_vec),
             lambda: (loop.rho, loop.kkt_inv, it, status))
-        return _Loop(it, rho, kkt_inv, status, iterations, count, prim_res, dual_res)
+        return _Loop(it, rho, kkt_inv, status, iterations, count, prim_res, dual_res,
+                     objective)
 
     def cond(loop):
         running = jnp.sum(loop.status < 0)
@@ -841,7 +847,7 @@ def _result(problem: _Problem, loop: _Loop) -> Solution:
     z, y = _slack_dual(loop.it.v, _rho_vector(loop.rho, row_type), bounds)
     status = jnp.where(loop.status < 0, Status.MAX_ITER_REACHED, loop.status).astype(jnp.int32)
     return Solution(x=D * loop.it.x, y=E * y / c, z=z / E, status=status,
-                    iterations=loop.iterations, objective=_objective(data, bounds, loop.it.x),
+                    iterations=loop.iterations, objective=loop.objective / c,
                     prim_res=loop.prim_res, dual_res=loop.dual_res)
 
 
@@ -918,11 +924,16 @@ def _setup(P, q, A, l, u, x0, y0, settings: Settings) -> tuple[_Problem, _Loop]:
     rho = jnp.full(c.shape, settings.rho, q.dtype)
     rho_vec = _rho_vector(rho, problem.row_type)
 
-    # Warm start: x̄ = D⁻¹x, ȳ = cE⁻¹y, z̄ = Π(Āx̄), carried as v = z̄ + ȳ/ρ (cold: v = Π(0)).
-    xs = x0 / D
-    v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
+    # Warm start: x̄ = D⁻¹x, ȳ = cE⁻¹y, z̄ = Π(Āx̄), carried as v = z̄ + ȳ/ρ (cold, x0 None:
+    # v = Π(0)). The objective is that of x̄ until a check replaces it.
+    no_residual = jnp.zeros(batch, q.dtype)
+    if x0 is None:
+        xs, v0, objective = jnp.zeros_like(q), jnp.clip(0.0, bounds.l, bounds.u), no_residual
+    else:
+        xs = x0 / D
+        v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
+        objective = _scaled_objective(data, bounds, xs)
     kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
     status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
-    no_residual = jnp.zeros(batch, q.dtype)
     return problem, _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
-                          jnp.zeros((), jnp.int32), no_residual, no_residual)
+                          jnp.zeros((), jnp.int32), no_residual, no_residual, objective)

@@ -7,9 +7,9 @@ and writes its result to the device memory, and the check after them is as many 
 planner's batch sizes the chain is launch-bound, at large batches memory-bound. Here the
 ``check_termination`` iterations of a shared-mode solve with a block-diagonal A run in one
 kernel: each program takes ``block`` problems (columns), reads their bounds and iterate once,
-keeps the iterate on the chip for all the iterations, writes it once and with it the 19 norms
+keeps the iterate on the chip for all the iterations, writes it once and with it the 20 norms
 of ``admm._Norms`` that the check needs (the residuals, the ρ update's ratio and the
-infeasibility certificates' tests).
+infeasibility certificates' tests) and the objective.
 
 Layout. With A = blockdiag(Ā_0, …, Ā_{K-1}) of blocks [r, c], variable j·… of block k is
 x[k·c + j] and row i of block k is v[k·r + i]. The kernel works on the planes x_j = x[j::c]
@@ -50,7 +50,7 @@ WARPS = 4
 PRELOAD = False           # q, l, u read at every iteration
 REREAD = False            # the KKT inverse's blocks read where the compiler puts them
 INFINITY = 1e20           # admm.INFINITY: bounds at or beyond it are infinite
-NORMS = 19                # the fields of admm._Norms, in order
+NORMS = 20                # the fields of admm._Norms, in order
 
 
 def supported(kkt_inv: jax.Array, blocks: jax.Array) -> str | None:
@@ -200,7 +200,8 @@ def _kernel(active_ref, running_ref, kkt_ref, p_ref, a_ref, rho_ref, d_ref, e_re
              norm([e[i] * dy[i] for i in range(r)]),
              support, norm(times_a_transposed(dy), d), dx,
              total([q[j] * delta_x[j] for j in range(c)]), in_cone,
-             norm(times(p_ref, delta_x), d))
+             norm(times(p_ref, delta_x), d),
+             total([0.5 * x[j] * px[j] + q[j] * x[j] for j in range(c)]))
     for index, value in enumerate(norms):
         pallas_triton.store(norms_ref.at[_index(index), :], value, mask=columns)
 
@@ -230,7 +231,7 @@ def chunk(kkt_inv: jax.Array, data, rho_vec: jax.Array, bounds, it, running: jax
         warps per program and whether q, l, u stay in registers (GPU tuning choices).
 
     Returns:
-      ((x [n, B], v [m, B]) the new iterate, norms [19, B] the fields of ``admm._Norms``).
+      ((x [n, B], v [m, B]) the new iterate, norms [20, B] the fields of ``admm._Norms``).
     """
     k, r, c, _ = data.A.blocks.shape
     batch = it.x.shape[1]
