@@ -87,6 +87,7 @@ def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str
     roots of a setup share their shapes, so the walking root stands for both."""
     problem, timers = walking_root(setup)
     root = search.Root(problem, timers)
+    prepared = jax.eval_shape(functools.partial(search.with_prediction, setup=setup), root)
     key = jax.random.key(0)
     counter = jax.ShapeDtypeStruct((), jnp.int32)             # max_steps and the ticket
     jobs = []
@@ -100,7 +101,7 @@ def compile_jobs(config: search.PlannerConfig, setup: MPCSetup, which: tuple[str
                      {"config": case_config, "setup": setup, "evaluator": evaluator}))
         state = jax.eval_shape(functools.partial(search._start, config=case_config), key, root)
         for phase in (evaluator,) if late is None else (evaluator, late):
-            jobs.append((search._search_jit, (state, root, params, counter, counter),
+            jobs.append((search._search_jit, (state, prepared, params, counter, counter),
                          {"config": case_config, "evaluator": phase}))
     if with_optimality:
         small = _optimality_setup(setup)
@@ -166,6 +167,7 @@ def step_breakdown(config: search.PlannerConfig, setup: MPCSetup, root: search.R
                                            evaluator=evaluator), key, root, None,
                          repeats=repeats)
     step_seconds, sizes, trees = [], [], []
+    root = search._with_prediction_jit(root, setup=setup)      # as plan_with_budget's steps
     with deadline.DEADLINES.until(math.inf) as ticket:
         state = search._start_jit(key, root, config=config)
         while int(state.status) == search.Status.RUNNING:
