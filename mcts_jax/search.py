@@ -189,9 +189,10 @@ class Root(NamedTuple):
       problem: the MPC problem now (state, reference over the horizon, contact, feet).
       timers: the measured contact state and swing/stance timers.
       prediction: the problem's states as an affine function of the contact wrenches
-        (``condensed.wrench_prediction``), from which every rollout's QP is built; it does not
-        depend on the node, so the planner computes it once per plan (:func:`with_prediction`)
-        where it is None.
+        (``condensed.wrench_prediction``), from which every rollout's QP is built. It does not
+        depend on the node, so the planner computes it from ``problem`` once at the start of
+        every plan (:func:`with_prediction`; one given is replaced, so it cannot be stale).
+        None outside a plan: an evaluator called on its own then computes its own.
     """
 
     problem: condensed.Problem
@@ -200,9 +201,7 @@ class Root(NamedTuple):
 
 
 def with_prediction(root: Root, setup: MPCSetup) -> Root:
-    """``root`` with its ``prediction`` (computed where it is None)."""
-    if root.prediction is not None:
-        return root
+    """``root`` with the ``prediction`` of its problem."""
     return root._replace(prediction=condensed.wrench_prediction(root.problem, setup.robot,
                                                                 setup.mpc))
 

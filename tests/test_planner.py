@@ -12,7 +12,7 @@ from mcts_gait import bench_planner
 from mcts_jax import contact, deadline, evaluators, search
 from mcts_jax.exhaustive import feasible_sequences, optimality, random_root
 from mcts_jax.tree import Tree
-from mpc_jax.condensed import MPCConfig
+from mpc_jax.condensed import MPCConfig, WrenchPrediction, wrench_prediction
 from mpc_jax.mpc import MPCSetup
 
 SETUP = MPCSetup(mpc=MPCConfig(horizon=6))                  # 0.24 s: tree depth 3 at 0.08 s
@@ -34,6 +34,16 @@ def nodes(tree):
 
 
 PARALLEL = dataclasses.replace(CONFIG, parallel_expansions=4, capacity=120)
+
+
+def test_with_prediction_replaces_a_given_prediction_by_the_problems_own():
+    root = roots(1, seed=3)[0]
+    stale = root._replace(prediction=WrenchPrediction(jnp.zeros(72), jnp.zeros((72, 36))))
+    got = search.with_prediction(stale, SETUP).prediction
+    want = wrench_prediction(root.problem, SETUP.robot, SETUP.mpc)
+    assert float(jnp.abs(want.response).max()) > 0
+    np.testing.assert_array_equal(got.free, want.free)
+    np.testing.assert_array_equal(got.response, want.response)
 
 
 @pytest.mark.parametrize("config", [CONFIG, PARALLEL], ids=["K=1", "K=4"])
