@@ -926,9 +926,9 @@ def _setup(P, q, A, l, u, x0, y0, settings: Settings) -> tuple[_Problem, _Loop]:
 
     # Warm start: x̄ = D⁻¹x, ȳ = cE⁻¹y, z̄ = Π(Āx̄), carried as v = z̄ + ȳ/ρ (cold, x0 None:
     # v = Π(0)). The objective is that of x̄ until a check replaces it.
-    no_residual = jnp.zeros(batch, q.dtype)
+    zeros = jnp.zeros(batch, q.dtype)
     if x0 is None:
-        xs, v0, objective = jnp.zeros_like(q), jnp.clip(0.0, bounds.l, bounds.u), no_residual
+        xs, v0, objective = jnp.zeros_like(q), jnp.clip(0.0, bounds.l, bounds.u), zeros
     else:
         xs = x0 / D
         v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
@@ -936,4 +936,4 @@ def _setup(P, q, A, l, u, x0, y0, settings: Settings) -> tuple[_Problem, _Loop]:
     kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
     status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
     return problem, _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
-                          jnp.zeros((), jnp.int32), no_residual, no_residual, objective)
+                          jnp.zeros((), jnp.int32), zeros, zeros, objective)
