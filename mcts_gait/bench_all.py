@@ -15,11 +15,14 @@ tuning choices timed against XLA's iterations on one chunk, and the two breakdow
 programs take one to three minutes each to compile on a GPU's host, so it is not part of the
 default run. On a GPU the long compiles of every part (the QP benchmark's builds and solves,
 each planner case's search programs, the generation's round and parts) run first, in one pass of
-parallel threads (``compile`` in ``seconds_per_part``): one planner takes a minute or more to
-compile on the host, and case after case they did not fit one call. Elsewhere each part compiles
-its own programs, the QP and generation benchmarks in parallel threads. A part's own compile
-figures (``compile_s``) are then what its first calls still cost. Each JSON is written as soon
-as its part ends, with the seconds each part took, so a call cut short keeps what finished.
+parallel threads (``compile`` in ``seconds_per_part``): case after case they did not fit one
+call. With the command line's XLA flags (``cli.GPU_XLA_FLAGS``: cuBLAS products, no Triton GEMM
+autotuning) the pass took 144 s and the whole run 250 s in a fresh process on an H200
+(2026-12-21); with XLA's default flags one planner program alone took 127 s. Elsewhere each
+part compiles its own programs, the QP and generation benchmarks in parallel threads. A part's
+own compile figures (``compile_s``) are then what its first calls still cost. Each JSON is
+written as soon as its part ends, with the seconds each part took, so a call cut short keeps
+what finished.
 Arguments left out take the platform's :data:`DEFAULTS` (fewer on a GPU: what fits one call),
 which the CLI fills in before it checks them.
 """

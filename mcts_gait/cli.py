@@ -330,8 +330,19 @@ def _generate_arguments(parser: argparse.ArgumentParser, bench: bool) -> None:
 # (M = 120) in 0.91x, with M = 5 in 1.01x, and the control loop's QP in 1.04x; XLA's default
 # (products fused with element-wise work as well) 0.82x at 1,920, 0.89x at 1,024, 0.93x at 288
 # QPs, 0.95x for the control loop's QP; products with element-wise fusions fail on a
-# [1, 192, 192] parameter's layout. Only applied when the process has not set XLA_FLAGS itself.
+# [1, 192, 192] parameter's layout.
 CPU_XLA_FLAGS = "--xla_cpu_experimental_ynn_fusion_type=individual_dot,reduce"
+
+# XLA's GPU backend does the matrix products by cuBLAS instead of Triton GEMM fusions, whose
+# autotuning was most of the compile time. Measured on one H200 (JAX 0.11.2, 2026-12-21), each in
+# a fresh process: the vanilla K = 4 planner's two programs compiled in 31 s instead of 105 and
+# 136 s (38 s with autotuning off altogether, whose plans ran 1.05-1.14x slower) and planned from
+# the walking and pushed roots in 27.3 and 45.1 ms (median) against 27.1-28.2 and 43.6-45.4 ms.
+GPU_XLA_FLAGS = "--xla_gpu_enable_triton_gemm=false"
+
+# What the command line sets before JAX starts a backend, unless the process's environment has
+# XLA_FLAGS of its own. XLA reads both backends' flags on either.
+XLA_FLAGS = f"{CPU_XLA_FLAGS} {GPU_XLA_FLAGS}"
 
 # glibc's mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
@@ -595,7 +606,7 @@ def _start_processes(args) -> None:
 
 
 def _dispatch(args) -> int:
-    os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)        # before JAX starts a backend
+    os.environ.setdefault("XLA_FLAGS", XLA_FLAGS)            # before JAX starts a backend
     keep_freed_memory()
     _start_processes(args)
     _select_device(getattr(args, "device", None))

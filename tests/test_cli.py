@@ -122,6 +122,17 @@ def test_gpu_on_a_machine_without_one_is_a_clear_error():
     assert "mcts-gait run: --device gpu: no such device here" in lines[0]
 
 
+def test_the_command_lines_xla_flags_are_known_to_this_jax():
+    """XLA aborts a process whose XLA_FLAGS name a flag it does not know, before any Python
+    error; the command line sets :data:`cli.XLA_FLAGS` (CPU and GPU flags) on every platform."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    code = ("import os; from mcts_gait import cli; os.environ['XLA_FLAGS'] = cli.XLA_FLAGS; "
+            "import jax.numpy as jnp; print(float((jnp.ones((3, 3)) @ jnp.ones(3)).sum()))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120, env=env)
+    assert result.returncode == 0 and result.stdout.strip() == "9.0", result.stderr
+
+
 def test_version(capsys):
     assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"mcts-gait {mcts_gait.__version__}"
