@@ -188,8 +188,7 @@ def step_breakdown(config: search.PlannerConfig, setup: MPCSetup, root: search.R
     shared = config.rollout_model == "shared"
     build = jax.jit(lambda rows, weights: simulate.rollout_qps(
         root.problem, rows, weights, setup, config.tree_dt, shared))
-    solver = dataclasses.asdict(dataclasses.replace(setup.solver,
-                                                    max_iter=config.rollout_max_iter))
+    solver = dataclasses.asdict(evaluators.rollout_solver(config, setup))
     solve = jit_solve(solver)
     inputs = {size: (completions[jnp.arange(size) % completions.shape[0]],
                      jnp.ones(size, jnp.float32)) for size in sorted(set(sizes) - {0})}

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from mcts_jax import contact, simulate, value
+from mpc_jax import admm
 from mpc_jax.mpc import MPCSetup
 
 if TYPE_CHECKING:                                      # the search imports this module
@@ -81,6 +82,15 @@ def held_completion(sequences: jax.Array) -> jax.Array:
     last = jnp.take_along_axis(sequences, jnp.maximum(depths - 1, 0)[:, None], axis=1)
     steps = jnp.arange(sequences.shape[-1])
     return jnp.where(steps[None] < depths[:, None], sequences, last)
+
+
+def rollout_solver(config: PlannerConfig, setup: MPCSetup) -> admm.Settings:
+    """The solver settings of the rollouts' QPs: the MPC's, capped at ``rollout_max_iter``
+    iterations and without the infeasibility certificates, which these QPs never need: every
+    condensed QP is feasible (zero forces meet its constraints) and bounded (its force bounds
+    enclose a bounded set)."""
+    return dataclasses.replace(setup.solver, max_iter=config.rollout_max_iter,
+                               detect_infeasibility=False)
 
 
 def _no_rollouts(sequences: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -135,7 +145,7 @@ class Rollouts:
         actions = jnp.take_along_axis(sequences, jnp.maximum(depths - 1, 0)[:, None], 1)[:, 0]
         order = jnp.argsort(~mask, stable=True)                    # the real nodes first
         live = mask[order]
-        solver = dataclasses.replace(self.setup.solver, max_iter=config.rollout_max_iter)
+        solver = rollout_solver(config, self.setup)
         statistic = jnp.min if config.rollout_statistic == "min" else jnp.mean
 
         def draw(size):

@@ -85,6 +85,13 @@ class Settings:
     Attributes:
       eps_abs, eps_rel: absolute and relative tolerances of the primal and dual residuals.
       eps_prim_inf, eps_dual_inf: tolerances of the infeasibility certificates.
+      detect_infeasibility: test OSQP's primal and dual infeasibility certificates at each
+        check (statuses PRIMAL_INFEASIBLE, DUAL_INFEASIBLE). Off, a check skips them, about a
+        third of its work on a CPU (batch 1,920: 2.9 instead of 4.6 ms), and an infeasible
+        problem runs to max_iter (MAX_ITER_REACHED). Only for QPs that are feasible and bounded
+        by construction, as the planner's rollouts are (``condensed``: f = 0 meets every
+        constraint, and the force bounds enclose a bounded set). The iteration kernel
+        computes the certificates' norms regardless.
       max_iter: iteration limit.
       rho: initial ADMM step size ρ (of the scaled problem). OSQP's 0.1 is the default; the
         condensed SRB-MPC QPs converge in the fewest iterations from 3e-5 with checks and ρ
@@ -122,6 +129,7 @@ class Settings:
     eps_rel: float = 1e-3
     eps_prim_inf: float = 1e-4
     eps_dual_inf: float = 1e-4
+    detect_infeasibility: bool = True
     max_iter: int = 4000
     rho: float = 0.1
     sigma: float = 1e-6
@@ -241,7 +249,8 @@ class Solution:
 
 
 def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
-          eps_prim_inf: float = 1e-4, eps_dual_inf: float = 1e-4, max_iter: int = 4000,
+          eps_prim_inf: float = 1e-4, eps_dual_inf: float = 1e-4,
+          detect_infeasibility: bool = True, max_iter: int = 4000,
           rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6, adaptive_rho: bool = True,
           adaptive_rho_interval: int = 25, adaptive_rho_tolerance: float = 5.0,
           check_termination: int = 5, scaling: int = 10, tail_fraction: float = 0.125,
@@ -268,7 +277,8 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
       needs ``jax_enable_x64``). ``solve`` is pure and can be used inside ``jit`` and ``vmap``.
     """
     settings = Settings(eps_abs=eps_abs, eps_rel=eps_rel, eps_prim_inf=eps_prim_inf,
-                        eps_dual_inf=eps_dual_inf, max_iter=max_iter, rho=rho, sigma=sigma,
+                        eps_dual_inf=eps_dual_inf, detect_infeasibility=detect_infeasibility,
+                        max_iter=max_iter, rho=rho, sigma=sigma,
                         alpha=alpha, adaptive_rho=adaptive_rho,
                         adaptive_rho_interval=adaptive_rho_interval,
                         adaptive_rho_tolerance=adaptive_rho_tolerance,
@@ -620,7 +630,23 @@ def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
     Ax = _a_matvec(data.A, after.x)
     Aty = _a_rmatvec(data.A, y)
     dual = Px + bounds.q + Aty
-    # OSQP's infeasibility certificates, from the last iteration's steps.
+    if settings.detect_infeasibility:
+        certificates = _certificate_norms(data, rho_vec, bounds, before, after, y, settings)
+    else:       # values that pass no certificate's first test
+        zero = jnp.zeros_like(bounds.q_norm)
+        inf = jnp.full_like(zero, jnp.inf)
+        certificates = (zero, zero, inf, zero, zero, zero, inf)
+    objective = jnp.sum(0.5 * after.x * Px + bounds.q * after.x, axis=0)
+    return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
+                  _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
+                  _inf(Aty), *certificates, objective)
+
+
+def _certificate_norms(data, rho_vec, bounds, before, after, y, settings) -> tuple:
+    """The norms of OSQP's infeasibility certificates, from the last iteration's steps
+    ``before`` → ``after`` (y: the dual of ``after``): the ``dy`` … ``p_dx`` of
+    :class:`_Norms`."""
+    D, E, c = data.scaling
     delta_x = after.x - before.x
     dy = _polar_dy(y - _slack_dual(before.v, rho_vec, bounds)[1], bounds)
     upper_inf, lower_inf = _recession(bounds)
@@ -639,10 +665,7 @@ def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
                             lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm)
     p_dx = _unless_needed(_dual_candidate(dx_norm, q_dx, in_cone, c, settings),
                           lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm)
-    objective = jnp.sum(0.5 * after.x * Px + bounds.q * after.x, axis=0)
-    return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
-                  _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
-                  _inf(Aty), dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx, objective)
+    return dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx
 
 
 def _check(norms: _Norms, bounds, c, settings) -> _Check:

@@ -95,6 +95,8 @@ class MPCConfig:
             raise ValueError(f"MPC dt must be positive, got {self.dt}")
         if not self.friction > 0:
             raise ValueError(f"friction coefficient must be positive, got {self.friction}")
+        if not self.max_normal_force > 0:       # else a stance foot's 0 ≤ f_z ≤ bound fails
+            raise ValueError(f"max_normal_force must be positive, got {self.max_normal_force}")
 
     @property
     def state_weights(self) -> jax.Array:

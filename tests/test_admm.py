@@ -83,6 +83,29 @@ def test_infeasible_and_unbounded_statuses_and_finite_outputs():
             assert clarabel_solve(*problem).status == name
 
 
+def test_without_the_certificates_infeasible_qps_run_to_max_iter_and_the_rest_is_unchanged():
+    """``detect_infeasibility=False`` skips only OSQP's certificates: the infeasible and the
+    unbounded QPs above end at max_iter with finite outputs, and feasible QPs take the same
+    iterations to the same solution as with the certificates."""
+    rng = np.random.default_rng(3)
+    for problems in ([primal_infeasible_qp(rng, 8, 10) for _ in range(5)],
+                     [dual_infeasible_qp(rng, 8) for _ in range(5)]):
+        with jax.enable_x64(True):
+            sol = admm.solve(*stack(problems), max_iter=300, detect_infeasibility=False)
+        assert admm.status_name(sol.status).tolist() == ["max_iter_reached"] * 5
+        assert np.all(np.asarray(sol.iterations) == 300)
+        for field in (sol.x, sol.y, sol.z, sol.objective, sol.prim_res, sol.dual_res):
+            assert np.all(np.isfinite(np.asarray(field)))
+    feasible = stack([random_feasible_qp(rng, 10, 14) for _ in range(PER_SIZE)])
+    with jax.enable_x64(True):
+        with_them, without = (admm.solve(*feasible, **TIGHT, detect_infeasibility=detect)
+                              for detect in (True, False))
+    assert np.all(np.asarray(without.status) == admm.Status.SOLVED)
+    np.testing.assert_array_equal(np.asarray(without.iterations), np.asarray(with_them.iterations))
+    np.testing.assert_allclose(np.asarray(without.x), np.asarray(with_them.x), rtol=1e-12,
+                               atol=1e-12)
+
+
 def test_non_finite_input_and_crossed_bounds_give_statuses():
     rng = np.random.default_rng(4)
     P, q, A, l, u = stack([random_feasible_qp(rng, 5, 4) for _ in range(4)])

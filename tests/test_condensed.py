@@ -159,6 +159,23 @@ def test_shared_qps_equal_exact_qps_when_schedules_agree():
         assert float(shared.constant[i]) == pytest.approx(float(exact.constant), rel=1e-9)
 
 
+def test_every_condensed_qp_is_feasible_at_zero_force_and_bounded():
+    """What lets the planner's rollouts skip the infeasibility certificates
+    (``evaluators.rollout_solver``): zero forces (ΔU = −U_ref) meet every row, and a linear
+    objective in any direction has a finite minimum over the constraints (Clarabel, P = 0)."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        problem, schedule = random_problem(rng)
+        qp = jax.tree.map(np.asarray, build(problem, schedule))
+        A = np.asarray(admm.BlockDiagonal(qp.A.blocks).todense())
+        rows = A @ -qp.offset
+        assert np.all(qp.l - 1e-9 * np.abs(qp.l) <= rows + 1e-6)
+        assert np.all(rows <= qp.u + 1e-9 * np.abs(qp.u) + 1e-6)
+        direction = rng.normal(size=qp.q.shape)
+        bounded = clarabel_solve(np.zeros_like(qp.P), direction, A, qp.l, qp.u)
+        assert bounded.status == "solved" and np.isfinite(bounded.objective)
+
+
 def test_random_mpc_qps_agree_with_osqp_and_clarabel():
     """200 condensed QPs of random states and schedules (horizon 8: 96 forces, 160 rows)."""
     rng = np.random.default_rng(5)

@@ -40,10 +40,13 @@ def test_wrong_type_and_wrong_length_are_errors(tmp_path):
         load_setup(path)
 
 
-def test_invalid_values_are_rejected_by_the_dataclasses(tmp_path):
+@pytest.mark.parametrize("text, name", [("solver:\n  alpha: 2.5\n", "alpha"),
+                                        ("mpc:\n  max_normal_force: -1.0\n",
+                                         "max_normal_force")])
+def test_invalid_values_are_rejected_by_the_dataclasses(tmp_path, text, name):
     path = tmp_path / "values.yaml"
-    path.write_text("solver:\n  alpha: 2.5\n")
-    with pytest.raises(ValueError, match="alpha"):
+    path.write_text(text)
+    with pytest.raises(ValueError, match=name):
         load_setup(path)
 
 
