@@ -6,25 +6,25 @@ of the largest, and both solves' kernels traced: ``bench_profile``); the planner
 M = 120 for each K, M = 5, hybrid, the value function alone; walking and pushed roots; unbudgeted
 and under the 80 ms budget; the exhaustive-search check); on a GPU the dataset generation on MJX
 (256 robots of the shipped generate config, the paper's planner; ``--generate-robots``, 0 to
-leave it out); then, with ``--numerics`` (the default on a CPU), the QP solver's numerics (one
-batch on each platform at hand in float32 and float64, on a GPU also with each tensor-core
-matmul algorithm) and one expansion's rollouts cold and warm-started from the parent: on a GPU
-they take three minutes more, which one call has no room for (2026-12-20, H200: 16 s, 60 s and
-over 100 s). ``--kernel`` adds the iteration kernel (``admm.Settings.iteration_kernel``): its
-tuning choices timed against XLA's iterations on one chunk, and the two breakdowns with it; its
-programs take one to three minutes each to compile on a GPU's host, so it is not part of the
-default run. On a GPU the long compiles of every part (the QP benchmark's builds and solves,
-each planner case's search programs, the generation's round and parts) run first, in one pass of
-parallel threads (``compile`` in ``seconds_per_part``): case after case they did not fit one
-call. With the command line's XLA flags (``cli.GPU_XLA_FLAGS``: cuBLAS products, no Triton GEMM
-autotuning) the pass took 144 s and the whole run 250 s in a fresh process on an H200
-(2026-12-21); with XLA's default flags one planner program alone took 127 s. Elsewhere each
-part compiles its own programs, the QP and generation benchmarks in parallel threads. A part's
-own compile figures (``compile_s``) are then what its first calls still cost. Each JSON is
-written as soon as its part ends, with the seconds each part took, so a call cut short keeps
-what finished.
-Arguments left out take the platform's :data:`DEFAULTS` (fewer on a GPU: what fits one call),
-which the CLI fills in before it checks them.
+leave it out); then, unless ``--no-numerics``, the QP solver's numerics (one batch on each
+platform at hand in float32 and float64, on a GPU also with each tensor-core matmul algorithm)
+and one expansion's rollouts cold and warm-started from the parent. ``--kernel`` adds the
+iteration kernel (``admm.Settings.iteration_kernel``): its tuning choices timed against XLA's
+iterations on one chunk, and the two breakdowns with it; its programs take one to three minutes
+each to compile on a GPU's host, so it is not part of the default run.
+
+On a GPU the long compiles of every part (the QP benchmark's builds and solves, each planner
+case's search programs, the generation's round and parts) run first, in one pass of parallel
+threads (``compile`` in ``seconds_per_part``). With the command line's XLA flags
+(``cli.GPU_XLA_FLAGS``: cuBLAS products, no Triton GEMM autotuning) a bare H100 ran the whole
+default run in 289 s (2026-12-21: compile pass 90 s, numerics, warm start and precision sweep
+6, 25 and 76 s); with XLA's default flags one planner program alone took 127 s to compile, and
+the pass did not fit one call. Elsewhere each part compiles its own programs, the QP and
+generation benchmarks in parallel threads. A part's own compile figures (``compile_s``) are then
+what its first calls still cost. Each JSON is written as soon as its part ends, with the seconds
+each part took, so a call cut short keeps what finished. Arguments left out take the platform's
+:data:`DEFAULTS` (fewer on a GPU: what fits one call), which the CLI fills in before it checks
+them.
 """
 
 from __future__ import annotations
@@ -44,12 +44,12 @@ from train.generate import load_generate_config
 # What a run measures unless its arguments say otherwise. On a GPU, what fits one call of
 # well under 10 minutes: the vanilla planner at the K of real-time use (K = 1 and 2 are over
 # the 80 ms budget there) with the rollout ladder of the shipped `realtime-gpu` config, three
-# repeats, 256 robots of dataset generation (on an H200: 1,241 trees/min, 103 s to compile,
-# 2026-12-13), no numerics. On a CPU every K, five repeats, no generation, the numerics.
+# repeats, 256 robots of dataset generation, the numerics (289 s in all from a bare H100,
+# 2026-12-21). On a CPU every K, five repeats, no generation, the numerics.
 DEFAULTS = {
     "gpu": {"batch": (1, 120, 1920, 30720, 122880), "parallel": (4, 8), "repeats": 3,
             "planner_repeats": 3, "osqp_count": 50, "exact_count": 50, "generate_robots": 256,
-            "numerics": False, "set": ["planner.rollout_buckets=[120, 480, 960]"]},
+            "numerics": True, "set": ["planner.rollout_buckets=[120, 480, 960]"]},
     "cpu": {"batch": (1, 120, 1920, 7680), "parallel": (1, 2, 4, 8), "repeats": 5,
             "planner_repeats": 5, "osqp_count": 200, "exact_count": 200, "generate_robots": 0,
             "numerics": True, "set": []},

@@ -197,8 +197,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="timed planning rounds of the generation benchmark (default: 2)")
     every.add_argument("--numerics", action=argparse.BooleanOptionalAction,
                        help="also the QP solver's numerics: float32 against float64, the warm "
-                            "start, on a GPU the matmul precisions (default: on a CPU only; "
-                            "three minutes more on a GPU)")
+                            "start, on a GPU the matmul precisions (default: on; about 110 s "
+                            "more on a GPU)")
     every.add_argument("--kernel", action="store_true",
                        help="also the iteration kernel (GPU only): its tuning choices against "
                             "XLA's iterations and the breakdowns with it (each kernel takes "

@@ -72,7 +72,7 @@ def test_bench_all_fills_left_out_arguments_with_the_platforms_defaults():
     from mcts_gait import bench_all, bench_objective
     gpu = bench_all.with_defaults(_all_args([]), "gpu")
     assert (gpu.parallel, gpu.planner_repeats, gpu.generate_robots, gpu.numerics) == (
-        (4, 8), 3, 256, False)
+        (4, 8), 3, 256, True)
     assert bench_objective.planner_config(gpu.set).rollout_buckets == (120, 480, 960)
     cpu = bench_all.with_defaults(_all_args([]), "cpu")
     assert (cpu.parallel, cpu.planner_repeats, cpu.generate_robots, cpu.numerics) == (
@@ -80,9 +80,9 @@ def test_bench_all_fills_left_out_arguments_with_the_platforms_defaults():
     assert bench_objective.planner_config(cpu.set) == bench_objective.planner_config([])
     # What a run gives wins, the same key of --set included.
     mine = bench_all.with_defaults(_all_args(["--parallel", "2", "--generate-robots", "0",
-                                              "--numerics", "--set",
+                                              "--no-numerics", "--set",
                                               "planner.rollout_buckets=[64]"]), "gpu")
-    assert (mine.parallel, mine.generate_robots, mine.repeats, mine.numerics) == ([2], 0, 3, True)
+    assert (mine.parallel, mine.generate_robots, mine.repeats, mine.numerics) == ([2], 0, 3, False)
     assert not bench_all.with_defaults(_all_args(["--no-numerics"]), "cpu").numerics
     assert bench_objective.planner_config(mine.set).rollout_buckets == (64,)
 
