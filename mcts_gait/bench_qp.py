@@ -468,25 +468,27 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
     rollouts are solved, then the M rollouts of each of its children (the parent's path + the
     child's contact + random completions: they share the parent's prefix) cold, and warm-started
     from the parent's solutions (their mean x and y, or the cheapest rollout's). Reports the
-    iterations to tolerance (median, p90, max: the batch waits for the max) and, at the planner's
-    iteration cap, the solved fraction, the tracking cost's error against the solve to tolerance
+    iterations to tolerance (median, p90, max: the batch waits for the max) and, with the
+    rollouts' solver settings (``evaluators.rollout_solver``: the planner's iteration cap), the
+    solved fraction, the tracking cost's error against the solve to tolerance
     and the batch's solve time."""
     from mcts_jax import search, simulate
-    from mcts_jax.evaluators import node_state
+    from mcts_jax.evaluators import node_state, rollout_solver
 
-    config = search.PlannerConfig(rollouts=rollouts)
+    config = search.PlannerConfig(rollouts=rollouts, rollout_max_iter=rollout_max_iter)
     problem, timers = walking_root(setup)
     horizon, rules, table = config.depth, config.timing, jnp.asarray(contact.CONTACTS)
     build = jax.jit(lambda s: condensed.build_shared_qps(
         problem, contact.to_schedule(table[s], config.tree_dt, setup.mpc.dt), setup.robot,
         setup.mpc))
 
-    def solver(max_iter):
-        settings = dict(dataclasses.asdict(setup.solver), max_iter=max_iter)
-        return jax.jit(lambda qp, x0, y0: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **settings,
+    def solver(settings: admm.Settings):
+        keywords = dataclasses.asdict(settings)
+        return jax.jit(lambda qp, x0, y0: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **keywords,
                                                      warm_start=(x0, y0)))
 
-    exact, capped = solver(setup.solver.max_iter), solver(rollout_max_iter)
+    # To tolerance with the MPC's settings; at the planner's cap with the rollouts' own.
+    exact, capped = solver(setup.solver), solver(rollout_solver(config, setup))
     print("rollouts of one expansion, cold or warm-started from the parent's solutions:",
           flush=True)
     rows = []
