@@ -636,7 +636,7 @@ def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
         zero = jnp.zeros_like(bounds.q_norm)
         inf = jnp.full_like(zero, jnp.inf)
         certificates = (zero, zero, inf, zero, zero, zero, inf)
-    objective = jnp.sum(0.5 * after.x * Px + bounds.q * after.x, axis=0)
+    objective = _scaled_objective(bounds, after.x, Px)
     return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
                   _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
                   _inf(Aty), *certificates, objective)
@@ -688,9 +688,9 @@ def _check(norms: _Norms, bounds, c, settings) -> _Check:
                   dual_infeasible)
 
 
-def _scaled_objective(data, bounds, x):
-    """[B] 1/2 xᵀP̄x + q̄ᵀx of the scaled problem at x (c × the unscaled objective)."""
-    return jnp.sum(0.5 * x * _matmul(data.P, x) + bounds.q * x, axis=0)
+def _scaled_objective(bounds, x, Px):
+    """[B] 1/2 xᵀP̄x + q̄ᵀx of the scaled problem at x, given P̄x (c × the unscaled objective)."""
+    return jnp.sum(0.5 * x * Px + bounds.q * x, axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -955,7 +955,7 @@ def _setup(P, q, A, l, u, x0, y0, settings: Settings) -> tuple[_Problem, _Loop]:
     else:
         xs = x0 / D
         v0 = jnp.clip(_a_matvec(As, xs), bounds.l, bounds.u) + (c * y0 / E) / rho_vec
-        objective = _scaled_objective(data, bounds, xs)
+        objective = _scaled_objective(bounds, xs, _matmul(Ps, xs))
     kkt_inv, convex = _kkt_inverse(data, rho_vec, settings.sigma)
     status0 = jnp.where((status0 < 0) & ~convex, Status.NON_CONVEX, status0).astype(jnp.int32)
     return problem, _Loop(_Iterate(xs, v0), rho, kkt_inv, status0, jnp.zeros(batch, jnp.int32),
