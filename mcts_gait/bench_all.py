@@ -8,18 +8,19 @@ and under the 80 ms budget; the exhaustive-search check); on a GPU the dataset g
 (256 robots of the shipped generate config, the paper's planner; ``--generate-robots``, 0 to
 leave it out); then, unless ``--no-numerics``, the QP solver's numerics (one batch on each
 platform at hand in float32 and float64, on a GPU also with each tensor-core matmul algorithm)
-and one expansion's rollouts cold and warm-started from the parent. ``--kernel`` adds the
-iteration kernel (``admm.Settings.iteration_kernel``): its tuning choices timed against XLA's
-iterations on one chunk, and the two breakdowns with it; its programs take one to three minutes
-each to compile on a GPU's host, so it is not part of the default run.
+and one expansion's rollouts cold and warm-started from the parent. On a GPU the QP part
+also times the iterations as XLA operations against the Pallas step kernel
+(``admm.Settings.iteration_kernel``) on the same QPs, at batch 1,920 and at the largest.
 
 On a GPU the long compiles of every part (the QP benchmark's builds and solves, each planner
 case's search programs, the generation's round and parts) run first, in one pass of parallel
 threads (``compile`` in ``seconds_per_part``). With the command line's XLA flags
 (``cli.GPU_XLA_FLAGS``: cuBLAS products, no Triton GEMM autotuning) a bare H100 ran the whole
 default run in 289 s (2026-12-21: compile pass 90 s, numerics, warm start and precision sweep
-6, 25 and 76 s); with XLA's default flags one planner program alone took 127 s to compile, and
-the pass did not fit one call. Elsewhere each part compiles its own programs, the QP and
+6, 25 and 76 s), and an H200 the run with batch 245,760 and the kernel comparison in 439 s
+(compile pass 150 s, the precision sweep at 245,760 113 s: it now sweeps at 122,880); with
+XLA's default flags one planner program alone took 127 s to compile, and the pass did not fit
+one call. Elsewhere each part compiles its own programs, the QP and
 generation benchmarks in parallel threads. A part's own compile figures (``compile_s``) are then
 what its first calls still cost. Each JSON is written as soon as its part ends, with the seconds
 each part took, so a call cut short keeps what finished. Arguments left out take the platform's
@@ -47,13 +48,18 @@ from train.generate import load_generate_config
 # repeats, 256 robots of dataset generation, the numerics (289 s in all from a bare H100,
 # 2026-12-21). On a CPU every K, five repeats, no generation, the numerics.
 DEFAULTS = {
-    "gpu": {"batch": (1, 120, 1920, 30720, 122880), "parallel": (4, 8), "repeats": 3,
+    "gpu": {"batch": (1, 120, 1920, 30720, 122880, 245760), "parallel": (4, 8), "repeats": 3,
             "planner_repeats": 3, "osqp_count": 50, "exact_count": 50, "generate_robots": 256,
             "numerics": True, "set": ["planner.rollout_buckets=[120, 480, 960]"]},
     "cpu": {"batch": (1, 120, 1920, 7680), "parallel": (1, 2, 4, 8), "repeats": 5,
             "planner_repeats": 5, "osqp_count": 200, "exact_count": 200, "generate_robots": 0,
             "numerics": True, "set": []},
 }
+
+
+# The batches of the GPU's precision sweep: a launch-bound one and a large one (at the largest
+# of the default batches, 245,760, the sweep took 113 s of a 439 s run on an H200).
+PRECISION_SWEEP_BATCHES = (1920, 122880)
 
 
 def with_defaults(args: argparse.Namespace, platform: str) -> argparse.Namespace:
@@ -168,6 +174,10 @@ def main(args) -> None:
         for name, batch in (("kernel_profile", 1920), ("kernel_profile_largest", max(batches))):
             qp[name] = part(name, lambda batch=batch: _kernel_profile(setup, batch))
             bench_profile.print_profile(qp[name])
+        print("iterations as XLA operations against the Pallas step kernel (the same QPs):",
+              flush=True)
+        qp["iteration_kernels"] = part("iteration_kernels", lambda: bench_qp.iteration_kernels(
+            setup, (1920, max(batches)), repeats=args.repeats))
     _write(args.out, "qp", qp)
     best = max(qp["batches"], key=lambda r: r["qps_per_s"])
     summary["qp_best"] = {"batch": best["batch"], "qps_per_s": best["qps_per_s"]}
@@ -206,18 +216,7 @@ def main(args) -> None:
         if gpu:        # the tensor-core algorithms against full float32 products
             print("matmul precisions (the same QPs):", flush=True)
             qp["precision_sweep"] = part("precision_sweep", lambda: bench_qp.precision_sweep(
-                setup, (1920, max(batches)), bench_qp.GPU_PRECISIONS, repeats=args.repeats))
-        _write(args.out, "qp", qp)
-    if args.kernel:
-        print("== the iteration kernel ==", flush=True)
-        qp["kernel_tuning"] = part("kernel_tuning", lambda: bench_qp.kernel_tuning(
-            setup, 1920, repeats=args.repeats))
-        bench_qp.print_kernel_tuning(qp["kernel_tuning"])
-        for name, batch in (("breakdown_kernel", 1920), ("breakdown_largest_kernel",
-                                                         max(batches))):
-            qp[name] = part(name, lambda batch=batch: bench_qp.breakdown(
-                setup, batch, repeats=args.repeats, iteration_kernel="auto"))
-            bench_qp.print_breakdown(qp[name])
+                setup, PRECISION_SWEEP_BATCHES, bench_qp.GPU_PRECISIONS, repeats=args.repeats))
         _write(args.out, "qp", qp)
     summary["seconds"] = time.perf_counter() - start
     _write(args.out, "summary", summary)

@@ -27,7 +27,7 @@ import numpy as np
 
 from mcts_gait import bench_profile
 from mcts_jax import contact
-from mpc_jax import admm, admm_kernel, condensed, footholds, reference
+from mpc_jax import admm, condensed, footholds, reference
 from mpc_jax.mpc import MPCSetup, solve_mpc
 from mpc_jax.reference_solvers import OSQPSolver
 
@@ -305,7 +305,7 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
     def fixed(iterations):
         fixed_settings = dict(settings, max_iter=iterations, eps_abs=1e-12, eps_rel=1e-12,
                               eps_prim_inf=1e-12, eps_dual_inf=1e-12, adaptive_rho=False,
-                              tail_fraction=0.0)
+                              tail_fraction=0.0, large_tail_fraction=0.0)
         return jax.jit(lambda qp: admm.solve(qp.P, qp.q, qp.A, qp.l, qp.u, **fixed_settings).x)
 
     check = setup.solver.check_termination
@@ -547,99 +547,54 @@ def warm_start(setup: MPCSetup, rollouts: int = 120, rollout_max_iter: int = 50,
     return rows
 
 
-# The iteration kernel's tuning choices that `bench all --kernel` times on a GPU,
-# 'matmul precision:problems per program:warps[:reread]' (see admm_kernel.chunk).
-KERNEL_TUNINGS = ("highest:32:4", "highest:16:4:reread", "TF32_TF32_F32_X3:16:4",
-                  "TF32_TF32_F32_X3:16:4:reread", "TF32_TF32_F32_X3:32:8:reread")
+def iteration_kernels(setup: MPCSetup, batches=(1920, 122880), repeats: int = 5,
+                      seed: int = 0) -> list[dict]:
+    """The solver's iterations as XLA operations against ``admm.Settings.iteration_kernel``
+    'pallas' (the KKT product, then ``admm_kernel.step``) on the same rollout QPs, timed in
+    turns: QP/s of each, the ratio, and the largest difference of the two solutions' P̃
+    (relative) and iterations. Batches the kernel cannot run get a row with the error."""
+    settings = dataclasses.asdict(setup.solver)
+    solves = {kernel: jit_solve(dict(settings, iteration_kernel=kernel))
+              for kernel in ("xla", "pallas")}
+    qps_of = {batch: rollout_qps(setup, batch, seed) for batch in batches}
+    programs = compile_in_parallel([(solve, (qps,)) for qps in qps_of.values()
+                                    for solve in solves.values()])
 
+    def seconds_of(solve, qps):
+        start = time.perf_counter()
+        jax.block_until_ready(solve(qps))
+        return time.perf_counter() - start
 
-def kernel_tuning_keywords(name: str) -> dict:
-    """'precision:block:warps[:reread]' as keywords of ``admm_kernel.chunk``."""
-    precision, block, warps, *rest = name.split(":")
-    if rest not in ([], ["reread"]):
-        raise ValueError(f"kernel tuning {name!r}: want 'precision:block:warps[:reread]'")
-    return {"matmul_precision": precision, "block": int(block), "warps": int(warps),
-            "reread": rest == ["reread"]}
-
-
-def kernel_tuning(setup: MPCSetup, batch: int = 1920, tunings=KERNEL_TUNINGS,
-                  repeats: int = 5, seed: int = 0, interpret: bool = False) -> dict:
-    """The iteration kernel with each tuning against XLA's iterations, on the first chunk of
-    a rollout batch (``check_termination`` iterations and the check's norms, the solver's
-    own scaling, ρ and factorisation): µs a chunk (median), the speed-up over XLA's chunk,
-    and how far the kernel's iterate and primal-residual norm are from XLA's (max relative).
-    The kernels compile in parallel threads (one to three minutes each on a GPU's host); a tuning
-    that does not compile or run is reported with its error. ``interpret`` runs Pallas's
-    interpreter (any device; tests)."""
-    qps = rollout_qps(setup, batch, seed)
-    settings = setup.solver
-    P, q, A, l, u, x0, y0, _ = admm._canonicalise(qps.P, qps.q, qps.A, qps.l, qps.u, None)
-    with jax.default_matmul_precision(settings.matmul_precision):     # as admm.solve does
-        problem, loop = jax.jit(functools.partial(admm._setup, settings=settings))(
-            P, q, A, l, u, x0, y0)
-    report = {"batch": batch, "steps": settings.check_termination, "rows": []}
-    reason = admm_kernel.supported(loop.kkt_inv, problem.data.A.blocks)
-    if reason:
-        return dict(report, skipped=reason)
-    args = (loop.kkt_inv, problem.data, admm._rho_vector(loop.rho, problem.row_type),
-            problem.bounds, loop.it, loop.status < 0)
-
-    @jax.jit
-    def xla(kkt_inv, data, rho_vec, bounds, it, running):
-        with jax.default_matmul_precision(settings.matmul_precision):
-            return admm._xla_chunk(data, kkt_inv, rho_vec, bounds, it, running, None, settings)
-
-    want_it, want_norms = xla(*args)
-    report["xla_us"] = 1e6 * median_time(xla, *args, repeats=repeats)
-
-    def kernel(name):
-        return jax.jit(functools.partial(
-            admm_kernel.chunk, steps=settings.check_termination, alpha=settings.alpha,
-            sigma=settings.sigma, eps_dual_inf=settings.eps_dual_inf, interpret=interpret,
-            **kernel_tuning_keywords(name)))
-
-    programs = compile_in_parallel([(kernel(name), (*args, settings.check_termination))
-                                    for name in tunings])
-    for name, (fn, compile_s) in zip(tunings, programs, strict=True):
-        row = {"tuning": name, "compile_s": compile_s}
-        if isinstance(fn, Exception):
-            report["rows"].append(dict(row, error=_error_text(fn)))
-            continue
+    rows = []
+    for index, (batch, qps) in enumerate(qps_of.items()):
         try:
-            (x, _), norms = fn(*args, settings.check_termination)
-            row["us"] = 1e6 * median_time(fn, *args, settings.check_termination,
-                                          repeats=repeats)
-            row["speedup_over_xla"] = report["xla_us"] / row["us"]
-            row["iterate_difference"] = float(jnp.abs(x - want_it.x).max()
-                                              / jnp.abs(want_it.x).max())
-            row["primal_norm_difference"] = float(jnp.abs(norms[0] - want_norms.primal).max()
-                                                  / jnp.abs(want_norms.primal).max())
-        except Exception as error:      # e.g. out of the device's resources at run time
-            row["error"] = _error_text(error)
-        report["rows"].append(row)
-    timed = [row for row in report["rows"] if "us" in row]
-    report["best"] = min(timed, key=lambda row: row["us"])["tuning"] if timed else None
-    return report
-
-
-def _error_text(error: Exception) -> str:
-    return f"{type(error).__name__}: {str(error)[-300:]}"
-
-
-def print_kernel_tuning(report: dict) -> None:
-    if "skipped" in report:
-        print(f"iteration kernel: not run ({report['skipped']})", flush=True)
-        return
-    print(f"iteration kernel, one chunk of {report['steps']} iterations + the check's norms, "
-          f"batch {report['batch']}: XLA {report['xla_us']:.0f} µs", flush=True)
-    for row in report["rows"]:
-        if "error" in row:
-            print(f"  {row['tuning']:<30} failed: {row['error'][:200]}", flush=True)
+            for program, _ in programs[2 * index:2 * index + 2]:
+                if isinstance(program, Exception):
+                    raise program
+            xla, kernel = (solve(qps) for solve in solves.values())      # warm
+            times = {name: [] for name in solves}
+            for _ in range(repeats):
+                for name, solve in solves.items():
+                    times[name].append(seconds_of(solve, qps))
+        except Exception as err:      # noqa: BLE001 - e.g. no Triton on this device: say so
+            rows.append({"batch": batch, "error": str(err)[:300]})
+            print(f"  batch {batch:>6}: the kernel did not run: {str(err)[:120]}", flush=True)
             continue
-        print(f"  {row['tuning']:<30} {row['us']:8.0f} µs ({row['speedup_over_xla']:.2f}x XLA), "
-              f"iterate {row['iterate_difference']:.1e} and primal norm "
-              f"{row['primal_norm_difference']:.1e} from XLA's; compiled in "
-              f"{row['compile_s']:.0f} s", flush=True)
+        seconds = {name: float(np.median(t)) for name, t in times.items()}
+        costs = [np.asarray(qps.cost(solution.x)) for solution in (xla, kernel)]
+        row = {"batch": batch, "xla_qps_per_s": batch / seconds["xla"],
+               "pallas_qps_per_s": batch / seconds["pallas"],
+               "speedup": seconds["xla"] / seconds["pallas"],
+               "cost_difference_max": float(np.max(np.abs(costs[1] - costs[0])
+                                                   / np.maximum(np.abs(costs[0]), 1e-9))),
+               "iterations_difference_max": int(np.max(np.abs(
+                   np.asarray(kernel.iterations) - np.asarray(xla.iterations))))}
+        rows.append(row)
+        print(f"  batch {batch:>6}: XLA {row['xla_qps_per_s']:>10,.0f} QP/s, kernel "
+              f"{row['pallas_qps_per_s']:>10,.0f} QP/s ({row['speedup']:.2f}x); P̃ differs by "
+              f"{100 * row['cost_difference_max']:.3f} % at most, iterations by "
+              f"{row['iterations_difference_max']}", flush=True)
+    return rows
 
 
 def kernel_profile(setup: MPCSetup, batch: int, calls: int = 2, seed: int = 0) -> dict:

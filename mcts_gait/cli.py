@@ -166,7 +166,7 @@ def _parser() -> argparse.ArgumentParser:
     every.add_argument("--config", metavar="YAML",
                        help="robot/mpc/solver config (default: built-in)")
     every.add_argument("--batch", type=_positive_int, nargs="+",
-                       help="QP batch sizes (default: 1 120 1920 30720 122880 on a GPU, "
+                       help="QP batch sizes (default: 1 120 1920 30720 122880 245760 on a GPU, "
                             "1 120 1920 7680 on a CPU)")
     every.add_argument("--repeats", type=_positive_int,
                        help="timed repeats per QP batch (default: 3 on a GPU, 5 on a CPU)")
@@ -199,10 +199,6 @@ def _parser() -> argparse.ArgumentParser:
                        help="also the QP solver's numerics: float32 against float64, the warm "
                             "start, on a GPU the matmul precisions (default: on; about 110 s "
                             "more on a GPU)")
-    every.add_argument("--kernel", action="store_true",
-                       help="also the iteration kernel (GPU only): its tuning choices against "
-                            "XLA's iterations and the breakdowns with it (each kernel takes "
-                            "1-3 min to compile on a GPU's host)")
     soak = which.add_parser("soak", help="long pushed runs: memory, NaN, fallbacks, falls")
     soak.add_argument("--duration", type=_positive_float, default=600.0,
                       help="simulated seconds per run (default: 600)")
@@ -664,9 +660,6 @@ def _dispatch(args) -> int:
             check_output_folder(args.out)
             import jax
             platform = jax.devices()[0].platform
-            if args.kernel and platform != "gpu":
-                raise UsageError("--kernel: the iteration kernel runs on a GPU; this device "
-                                 f"is a {platform}")
             from mcts_gait import bench_all
             args = bench_all.with_defaults(args, platform)
             if args.generate_robots:          # the platform's default count too

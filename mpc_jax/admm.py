@@ -52,6 +52,10 @@ MIN_SCALING = 1e-4
 MAX_SCALING = 1e4
 DIVISION_TOL = 1e-30
 MIN_TAIL = 8              # a tail of fewer problems is not split off again (launch-bound)
+# A level of at least this many problems is bandwidth-bound on a GPU (below it an iteration costs
+# about the same whatever the size): its tail is Settings.large_tail_fraction, and
+# iteration_kernel='auto' runs admm_kernel.step there.
+LARGE_BATCH = 16384
 # Values of Settings.matmul_precision: JAX's precision levels and its dot-algorithm presets.
 MATMUL_PRECISIONS = ("default", "high", "highest",
                      *(p.name for p in jax.lax.DotAlgorithmPreset if p.name != "DEFAULT"))
@@ -106,23 +110,24 @@ class Settings:
       tail_fraction: once at most this fraction of a batch still runs, those problems carry on
         as a batch of their own, and so on while a tail holds at least ``MIN_TAIL`` problems
         (0 switches this off; the results do not depend on it beyond the shared ρ adaptation,
-        which then follows the remaining problems). Halves (0.5) pay at large batches on a
-        GPU (+15 % QP/s at 122,880 QPs on an H200) but compile each level once more; the
-        default suits the planner's rollout solves, which stop after 50 iterations.
+        which then follows the remaining problems). The default suits the planner's rollout
+        solves (a few thousand QPs, which stop after 50 iterations).
+      large_tail_fraction: the tail_fraction of a level of at least ``LARGE_BATCH`` problems.
+        There an iteration's cost grows with the batch, and halves pay although each level
+        compiles once more (H200, 122,880 QPs: +16–21 % QP/s over 0.125).
       unroll: unroll the iterations between checks (fewer loop launches on a GPU).
       matmul_precision: precision of the matrix products: 'highest' (full float32), 'default'
         (on a GPU, TF32 tensor cores: about 1e-3 relative error per product), 'high', or the
         name of a ``jax.lax.DotAlgorithmPreset`` that the device supports, e.g. on a GPU
         'BF16_BF16_F32_X3' (three bfloat16 tensor-core passes, about 1e-5), 'BF16_BF16_F32_X6'
         or 'TF32_TF32_F32_X3' (about float32's accuracy, on tensor cores).
-      iteration_kernel: how the iterations between two checks run: 'xla' (one XLA operation
-        after another), 'pallas' (one kernel, :mod:`mpc_jax.admm_kernel`: shared mode, a
-        ``BlockDiagonal`` A of a power-of-two number ≥ 16 of blocks, float32; on a device
-        other than a GPU it runs in Pallas's interpreter, for tests), or 'auto' ('pallas' on
-        a GPU where the solve allows it, else 'xla'). The default is 'xla': on an H100 the
-        kernel agrees with it but is slower (batch 1,920, ten iterations and a check: 7.7 ms
-        with 'highest' products, 0.95 ms with 'TF32_TF32_F32_X3', XLA 0.67 ms), and so it
-        is on an H200 at large batches (its best tuning 15.2 ms against 10.1 ms at 122,880).
+      iteration_kernel: how an iteration runs: 'xla' (one XLA operation after another),
+        'pallas' (the KKT product, then one kernel for the rest, :func:`admm_kernel.step`:
+        a ``BlockDiagonal`` A, float32; on a device other than a GPU it runs in Pallas's
+        interpreter, for tests) or 'auto' (the default: 'pallas' on a GPU for a level of at
+        least ``LARGE_BATCH`` problems with a ``BlockDiagonal`` A, else 'xla'). On an H200
+        at 122,880 QPs the kernel makes a chunk of ten iterations and the check 1.14× faster;
+        at a few thousand QPs an iteration is launch-bound and it does not pay.
     """
 
     eps_abs: float = 1e-3
@@ -140,9 +145,10 @@ class Settings:
     check_termination: int = 5
     scaling: int = 10
     tail_fraction: float = 0.125
+    large_tail_fraction: float = 0.5
     unroll: bool = False
     matmul_precision: str = "highest"
-    iteration_kernel: str = "xla"
+    iteration_kernel: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.alpha < 2.0:
@@ -159,8 +165,9 @@ class Settings:
                              f"{self.adaptive_rho_interval} and {self.check_termination}")
         if self.scaling < 0:
             raise ValueError(f"scaling must be non-negative, got {self.scaling}")
-        if not 0.0 <= self.tail_fraction < 1.0:
-            raise ValueError(f"tail_fraction must lie in [0, 1), got {self.tail_fraction}")
+        for name in ("tail_fraction", "large_tail_fraction"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must lie in [0, 1), got {getattr(self, name)}")
         if self.matmul_precision not in MATMUL_PRECISIONS:
             raise ValueError("matmul_precision must be 'default', 'high', 'highest' or a "
                              "jax.lax.DotAlgorithmPreset name (e.g. 'BF16_BF16_F32_X3'), got "
@@ -254,8 +261,9 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
           rho: float = 0.1, sigma: float = 1e-6, alpha: float = 1.6, adaptive_rho: bool = True,
           adaptive_rho_interval: int = 25, adaptive_rho_tolerance: float = 5.0,
           check_termination: int = 5, scaling: int = 10, tail_fraction: float = 0.125,
-          unroll: bool = False, matmul_precision: str = "highest",
-          iteration_kernel: str = "xla", warm_start: tuple | None = None) -> Solution:
+          large_tail_fraction: float = 0.5, unroll: bool = False,
+          matmul_precision: str = "highest", iteration_kernel: str = "auto",
+          warm_start: tuple | None = None) -> Solution:
     """Solves min 1/2 xᵀPx + qᵀx s.t. l ≤ Ax ≤ u for a batch of QPs (see the module docstring).
 
     Args:
@@ -283,7 +291,8 @@ def solve(P, q, A, l, u, *, eps_abs: float = 1e-3, eps_rel: float = 1e-3,
                         adaptive_rho_interval=adaptive_rho_interval,
                         adaptive_rho_tolerance=adaptive_rho_tolerance,
                         check_termination=check_termination, scaling=scaling,
-                        tail_fraction=tail_fraction, unroll=unroll,
+                        tail_fraction=tail_fraction,
+                        large_tail_fraction=large_tail_fraction, unroll=unroll,
                         matmul_precision=matmul_precision, iteration_kernel=iteration_kernel)
     P, q, A, l, u, x0, y0, batch_shape = _canonicalise(P, q, A, l, u, warm_start)
     solution = _solve(P, q, A, l, u, x0, y0, settings=settings)
@@ -542,12 +551,18 @@ def _admm_step(data, kkt_inv, rho_vec, bounds, it, settings):
     x̃ = (P + σI + AᵀρA)⁻¹ (σx − q + Aᵀ(ρz − y)),  z̃ = Ax̃,  x ← αx̃ + (1 − α)x,
     z ← Π(αz̃ + (1 − α)z + y/ρ),  y ← y + ρ(αz̃ + (1 − α)z − z),  written on v = z + y/ρ.
     """
-    a, s = settings.alpha, settings.sigma
+    a = settings.alpha
+    x_tilde = _matmul(kkt_inv, _rhs(data, rho_vec, bounds, it, settings))
     z = jnp.clip(it.v, bounds.l, bounds.u)
-    rhs = s * it.x - bounds.q + _a_rmatvec(data.A, rho_vec * (2.0 * z - it.v))
-    x_tilde = _matmul(kkt_inv, rhs)
     z_tilde = _a_matvec(data.A, x_tilde)
     return _Iterate(a * x_tilde + (1.0 - a) * it.x, it.v + a * (z_tilde - z))
+
+
+def _rhs(data, rho_vec, bounds, it, settings):
+    """[n, B] σx − q + Aᵀ(ρz − y) = σx − q + Aᵀρ(2z − v), z = Π(v): the right-hand side of
+    an iteration's KKT system (:func:`_admm_step`)."""
+    z = jnp.clip(it.v, bounds.l, bounds.u)
+    return settings.sigma * it.x - bounds.q + _a_rmatvec(data.A, rho_vec * (2.0 * z - it.v))
 
 
 class _Norms(NamedTuple):
@@ -740,32 +755,45 @@ def _masked(mask, new, old):
     return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
 
 
-def _use_kernel(settings: Settings, data: _Data, kkt_inv: jax.Array) -> bool:
-    """Whether the iterations run as one kernel (``Settings.iteration_kernel``)."""
+def _use_kernel(settings: Settings, data: _Data, batch: int) -> bool:
+    """Whether the iterations of a level of ``batch`` problems run :func:`admm_kernel.step`
+    (``Settings.iteration_kernel``)."""
     if settings.iteration_kernel == "xla":
         return False
-    reason = ("A is dense" if not isinstance(data.A, BlockDiagonal)
-              else admm_kernel.supported(kkt_inv, data.A.blocks))
-    if settings.iteration_kernel == "pallas" and reason:
-        raise ValueError(f"iteration_kernel='pallas' cannot run this solve: {reason}")
-    return reason is None and (settings.iteration_kernel == "pallas"
-                               or jax.default_backend() == "gpu")
+    reason = (admm_kernel.supported(data.A.blocks) if isinstance(data.A, BlockDiagonal)
+              else "A is dense")
+    if settings.iteration_kernel == "pallas":
+        if reason:
+            raise ValueError(f"iteration_kernel='pallas' cannot run this solve: {reason}")
+        return True
+    return reason is None and jax.default_backend() == "gpu" and batch >= LARGE_BATCH
 
 
-def _xla_chunk(data: _Data, kkt_inv, rho_vec, bounds: _Bounds, it: _Iterate, running,
-               active_steps, settings: Settings) -> tuple[_Iterate, _Norms]:
+def _chunk(data: _Data, kkt_inv, rho_vec, bounds: _Bounds, it: _Iterate, running,
+           active_steps, settings: Settings, kernel: bool) -> tuple[_Iterate, _Norms]:
     """``check_termination`` iterations (:func:`_admm_step`) of the ``running`` problems, of
-    which the first ``active_steps`` take effect (None: all), as XLA operations: the new
-    iterate and the check's :class:`_Norms` (what ``admm_kernel.chunk`` computes in one
-    kernel)."""
+    which the first ``active_steps`` take effect (None: all), and the check's :class:`_Norms`.
+    An iteration is XLA operations, or with ``kernel`` two kernels: the KKT product and
+    :func:`admm_kernel.step`, which also forms the next iteration's right-hand side."""
     steps = settings.check_termination
 
-    def one(i, current):
-        new = _admm_step(data, kkt_inv, rho_vec, bounds, current, settings)
-        return new if active_steps is None else _masked(i < active_steps, new, current)
-    before = jax.lax.fori_loop(0, steps - 1, one, it, unroll=settings.unroll)
-    after = one(steps - 1, before)
-    return _masked(running, after, it), _norms(data, rho_vec, bounds, before, after, settings)
+    def advance(current, rhs):
+        if not kernel:
+            return _admm_step(data, kkt_inv, rho_vec, bounds, current, settings), None
+        (x, v), rhs = admm_kernel.step(
+            _matmul(kkt_inv, rhs), data.A.blocks, rho_vec, bounds, current,
+            alpha=settings.alpha, sigma=settings.sigma,
+            interpret=jax.default_backend() != "gpu")
+        return _Iterate(x, v), rhs
+
+    def one(i, carry):
+        new = advance(*carry)
+        return new if active_steps is None else _masked(i < active_steps, new, carry)
+    start = (it, _rhs(data, rho_vec, bounds, it, settings) if kernel else None)
+    before = jax.lax.fori_loop(0, steps - 1, one, start, unroll=settings.unroll)
+    after, _ = one(steps - 1, before)
+    return _masked(running, after, it), _norms(data, rho_vec, bounds, before[0], after,
+                                               settings)
 
 
 def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
@@ -773,7 +801,7 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
     """ADMM chunks until every problem has stopped, max_iter is reached, or at most
     ``until_running`` problems still run."""
     data, bounds, row_type = problem
-    kernel = _use_kernel(settings, data, loop.kkt_inv)
+    kernel = _use_kernel(settings, data, loop.status.shape[0])
 
     def kkt_inverse(rho):
         return _kkt_inverse(data, _rho_vector(rho, row_type), settings.sigma)
@@ -785,18 +813,8 @@ def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,
     def run_chunk(loop, rho_vec, active_steps):
         """check_termination iterations of the running problems, of which the first
         ``active_steps`` take effect: the new iterate and the check's :class:`_Norms`."""
-        running = loop.status < 0
-        steps = settings.check_termination
-        if kernel:
-            it, norms = admm_kernel.chunk(
-                loop.kkt_inv, data, rho_vec, bounds, loop.it, running,
-                steps if active_steps is None else active_steps, steps=steps,
-                alpha=settings.alpha, sigma=settings.sigma,
-                eps_dual_inf=settings.eps_dual_inf, matmul_precision=settings.matmul_precision,
-                interpret=jax.default_backend() != "gpu")
-            return _Iterate(*it), _Norms(*norms)
-        return _xla_chunk(data, loop.kkt_inv, rho_vec, bounds, loop.it, running, active_steps,
-                          settings)
+        return _chunk(data, loop.kkt_inv, rho_vec, bounds, loop.it, loop.status < 0,
+                      active_steps, settings, kernel)
 
     def adapt_rho(loop, it, chk, status, rho_vec):
         ratio = chk.ratio
@@ -899,11 +917,13 @@ def _put(tree, index, values, batch):
 def _finish(problem: _Problem, loop: _Loop, settings: Settings, shared: bool, batch: int,
             first_level: bool = False) -> Solution:
     """Runs ``loop`` to the end and returns its batch-last result. Once at most
-    ``tail_fraction`` of the batch still runs, those problems carry on as a batch of their own
-    (the batch's slowest decide how long it runs, and a smaller batch costs less per
-    iteration), and so on while a tail holds at least ``MIN_TAIL`` problems (the first tail
-    is always split off); each level is one more compiled loop."""
-    tail = int(batch * settings.tail_fraction)
+    ``tail_fraction`` (``large_tail_fraction`` from ``LARGE_BATCH`` problems) of the batch
+    still runs, those problems carry on as a batch of their own (the batch's slowest decide
+    how long it runs, and a smaller batch costs less per iteration), and so on while a tail
+    holds at least ``MIN_TAIL`` problems (the first tail is always split off); each level is
+    one more compiled loop."""
+    fraction = settings.large_tail_fraction if batch >= LARGE_BATCH else settings.tail_fraction
+    tail = int(batch * fraction)
     split = 0 < tail < batch and (first_level or tail >= MIN_TAIL)
     loop = _run(problem, loop, settings, shared, until_running=tail if split else 0)
     result = _result(problem, loop)

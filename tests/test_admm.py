@@ -176,6 +176,8 @@ def test_shape_errors_are_explicit():
         admm.solve(P, q, A, l, u, alpha=2.5)
     with pytest.raises(ValueError, match="matmul_precision must be .*DotAlgorithmPreset"):
         admm.solve(P, q, A, l, u, matmul_precision="BF16_X3")
+    with pytest.raises(ValueError, match=r"large_tail_fraction must lie in \[0, 1\)"):
+        admm.solve(P, q, A, l, u, large_tail_fraction=1.0)
 
 
 def test_a_dot_algorithm_preset_runs_the_products_it_names():
@@ -230,6 +232,26 @@ def test_tail_batches_at_every_level_return_what_the_whole_batch_would():
     assert np.sort(iterations)[-8] > np.sort(iterations)[-64] > np.median(iterations)
     np.testing.assert_array_equal(tails.iterations, iterations)
     np.testing.assert_array_equal(tails.status, whole.status)
+    np.testing.assert_allclose(tails.x, whole.x, rtol=1e-9, atol=1e-9)
+
+
+def test_a_large_batch_splits_off_halves_and_returns_what_the_whole_batch_would():
+    """``LARGE_BATCH`` shared-mode problems: tails of half the batch (``large_tail_fraction``),
+    then a level below ``LARGE_BATCH`` with ``tail_fraction``; with ρ fixed every problem's
+    iterations and solution are those of the batch run to the end without tails."""
+    rng = np.random.default_rng(11)
+    P, _, A, l, u = random_feasible_qp(rng, 6, 5)
+    batch = admm.LARGE_BATCH
+    q = rng.normal(size=(batch, 6)) * rng.uniform(0.1, 30.0, size=(batch, 1))
+    settings = dict(adaptive_rho=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=5000)
+    with jax.enable_x64(True):
+        whole = admm.solve(P, q, A, l, u, tail_fraction=0.0, large_tail_fraction=0.0, **settings)
+        tails = admm.solve(P, q, A, l, u, tail_fraction=0.125, large_tail_fraction=0.5,
+                           **settings)
+    iterations = np.asarray(whole.iterations)
+    assert np.all(np.asarray(whole.status) == admm.Status.SOLVED)
+    assert np.sort(iterations)[-batch // 16] > np.median(iterations)
+    np.testing.assert_array_equal(tails.iterations, iterations)
     np.testing.assert_allclose(tails.x, whole.x, rtol=1e-9, atol=1e-9)
 
 

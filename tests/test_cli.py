@@ -80,7 +80,6 @@ BAD_INPUTS = [
     (["bench", "planner", "--json", "{file}/out.json"], "--json {file}: exists and is not a"),
     (["bench", "planner", "--set", "planner.bogus=1"], "--set: unknown key 'bogus'"),
     (["bench", "all", "--set", "sim.push.force=0"], "--set: only planner.* keys apply here"),
-    (["bench", "all", "--kernel"], "--kernel: the iteration kernel runs on a GPU"),
     (["bench", "all", "--generate-robots", "-1"], "--generate-robots: must be at least 0"),
     (["bench", "soak", "--duration", "-1"], "--duration: must be positive"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),

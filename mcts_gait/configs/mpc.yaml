@@ -36,6 +36,7 @@ solver:                            # mpc_jax.admm.Settings (OSQP's names)
   check_termination: 10
   scaling: 10
   tail_fraction: 0.125
+  large_tail_fraction: 0.5         # the tail fraction of a level of at least 16,384 QPs
   unroll: false
   matmul_precision: highest
-  iteration_kernel: xla            # xla, auto (one Pallas kernel on a GPU) or pallas
+  iteration_kernel: auto           # auto (the Pallas step kernel on a GPU from 16,384 QPs), xla or pallas
