@@ -46,7 +46,9 @@ from train.generate import load_generate_config
 # well under 10 minutes: the vanilla planner at the K of real-time use (K = 1 and 2 are over
 # the 80 ms budget there) with the rollout ladder of the shipped `realtime-gpu` config, three
 # repeats, 256 robots of dataset generation, the numerics (289 s in all from a bare H100,
-# 2026-12-21). On a CPU every K, five repeats, no generation, the numerics.
+# 2026-12-21; 439 s on an H200 with batch 245,760, the kernel comparison and the precision sweep
+# at 245,760, which now runs at 122,880). On a CPU every K, five repeats, no generation, the
+# numerics.
 DEFAULTS = {
     "gpu": {"batch": (1, 120, 1920, 30720, 122880, 245760), "parallel": (4, 8), "repeats": 3,
             "planner_repeats": 3, "osqp_count": 50, "exact_count": 50, "generate_robots": 256,

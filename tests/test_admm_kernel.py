@@ -121,6 +121,23 @@ def test_the_kernel_is_refused_where_it_cannot_run_and_auto_falls_back():
     np.testing.assert_array_equal(auto.x, plain.x)
 
 
+def test_auto_runs_the_kernel_on_a_gpu_only_for_large_block_diagonal_levels(monkeypatch):
+    """'auto' picks the kernel for a level of at least ``LARGE_BATCH`` problems with a
+    block-diagonal float32 A on a GPU, and XLA's iterations for a smaller level, a dense A or
+    another device; 'pallas' and 'xla' pick what they name."""
+    shared = admm._Data(None, BlockDiagonal(jnp.ones((16, 5, 3, 1), jnp.float32)), None)
+    dense = admm._Data(None, jnp.ones((1, 80, 48), jnp.float32), None)
+    auto, xla, pallas = (admm.Settings(iteration_kernel=k) for k in ("auto", "xla", "pallas"))
+    large = admm.LARGE_BATCH
+    assert not admm._use_kernel(auto, shared, large)                  # this CPU
+    monkeypatch.setattr(admm.jax, "default_backend", lambda: "gpu")
+    assert admm._use_kernel(auto, shared, large)
+    assert not admm._use_kernel(auto, shared, large - 1)
+    assert not admm._use_kernel(auto, dense, large)
+    assert not admm._use_kernel(xla, shared, large)
+    assert admm._use_kernel(pallas, shared, 1)
+
+
 def test_the_kernel_refuses_float64():
     import jax
 
