@@ -20,12 +20,11 @@ default run in 289 s (2026-12-21: compile pass 90 s, numerics, warm start and pr
 6, 25 and 76 s), and an H200 the run with batch 245,760 and the kernel comparison in 439 s
 (compile pass 150 s, the precision sweep at 245,760 113 s: it now sweeps at 122,880); with
 XLA's default flags one planner program alone took 127 s to compile, and the pass did not fit
-one call. Elsewhere each part compiles its own programs, the QP and
-generation benchmarks in parallel threads. A part's own compile figures (``compile_s``) are then
-what its first calls still cost. Each JSON is written as soon as its part ends, with the seconds
-each part took, so a call cut short keeps what finished. Arguments left out take the platform's
-:data:`DEFAULTS` (fewer on a GPU: what fits one call), which the CLI fills in before it checks
-them.
+one call. Elsewhere each part compiles its own programs, the QP and generation benchmarks in
+parallel threads. A part's own compile figures (``compile_s``) are then what its first calls
+still cost. Each JSON is written as soon as its part ends, with the seconds each part took, so a
+call cut short keeps what finished. Arguments left out take the platform's :data:`DEFAULTS`
+(fewer on a GPU: what fits one call), which the CLI fills in before it checks them.
 """
 
 from __future__ import annotations

@@ -94,8 +94,7 @@ class Settings:
         third of its work on a CPU (batch 1,920: 2.9 instead of 4.6 ms), and an infeasible
         problem runs to max_iter (MAX_ITER_REACHED). Only for QPs that are feasible and bounded
         by construction, as the planner's rollouts are (``condensed``: f = 0 meets every
-        constraint, and the force bounds enclose a bounded set). The iteration kernel
-        computes the certificates' norms regardless.
+        constraint, and the force bounds enclose a bounded set).
       max_iter: iteration limit.
       rho: initial ADMM step size ρ (of the scaled problem). OSQP's 0.1 is the default; the
         condensed SRB-MPC QPs converge in the fewest iterations from 3e-5 with checks and ρ
