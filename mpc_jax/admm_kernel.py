@@ -159,6 +159,10 @@ def step(x_tilde: jax.Array, blocks: jax.Array, rho_vec: jax.Array, bounds, it, 
         in_specs=[*entry_specs, columns(c), columns(c), columns(r), columns(c), columns(r),
                   columns(r)],
         out_specs=[columns(c), columns(r), columns(c)],
+        # x and v are written over their inputs: a program reads its planes before it writes
+        # them, and no other program touches them. Without the aliases the loop that carries
+        # the iterate copies both outputs into its buffers after every iteration.
+        input_output_aliases={3: 0, 4: 1},
         compiler_params=pallas_triton.CompilerParams(num_warps=warps, num_stages=1),
         interpret=interpret)(*entries, planes(x_tilde, c), planes(it.x, c), planes(it.v, r),
                              planes(bounds.q, c), planes(bounds.l, r), planes(bounds.u, r))
