@@ -567,8 +567,9 @@ def _rhs(data, rho_vec, bounds, it, settings):
 class _Norms(NamedTuple):
     """[B] what a check needs of the chunk's last iterate (x, z, y) and of its last step (δx,
     δy), as infinity norms and two sums of scaled vectors (``/E``, ``/D``: of the unscaled
-    ones). Computed by :func:`_norms` (XLA) or, in one pass with the iterations, by
-    :mod:`mpc_jax.admm_kernel`; :func:`_check` turns them into the check's tests."""
+    ones). All but the last two come from one pass over the last step, XLA's
+    (:func:`_step_norms`) or one kernel (``admm_kernel.norms``), in the order of the fields;
+    :func:`_check` turns them into the check's tests."""
     primal: jax.Array        # ‖(Ax − z)/E‖∞, the unscaled primal residual
     dual: jax.Array          # ‖(Px + q + Aᵀy)/D‖∞, c × the unscaled dual residual
     ax: jax.Array            # ‖Ax/E‖∞
@@ -583,12 +584,13 @@ class _Norms(NamedTuple):
     scaled_aty: jax.Array    # ‖Aᵀy‖∞
     dy: jax.Array            # ‖E δy‖∞ of δy projected on the polar of the bounds' recession cone
     support: jax.Array       # uᵀ(δy)₊ + lᵀ(δy)₋ of that δy
-    aty_dy: jax.Array        # ‖Aᵀδy/D‖∞ (inf where no problem of the batch needs it)
     dx: jax.Array            # ‖D δx‖∞
     q_dx: jax.Array          # qᵀδx
-    in_cone: jax.Array       # 1 where Aδx/E lies in the recession cone of [l, u], else 0
-    p_dx: jax.Array          # ‖Pδx/D‖∞ (inf where no problem of the batch needs it)
+    adx_max: jax.Array       # max of Aδx/E over the rows with a finite upper bound (or -inf)
+    adx_min: jax.Array       # min of Aδx/E over the rows with a finite lower bound (or inf)
     objective: jax.Array     # 1/2 xᵀPx + qᵀx of the scaled problem (c × the unscaled one)
+    aty_dy: jax.Array        # ‖Aᵀδy/D‖∞ (inf where no problem of the batch needs it)
+    p_dx: jax.Array          # ‖Pδx/D‖∞ (inf where no problem of the batch needs it)
 
 
 class _Check(NamedTuple):
@@ -617,17 +619,26 @@ def _polar_dy(delta_y, bounds):
                                jnp.where(lower_inf, jnp.maximum(delta_y, 0.0), delta_y)))
 
 
+def _dual_step(before, after, rho_vec, bounds):
+    """[m, B] δy = ρ((v − z) − (v₀ − z₀)) of the step ``before`` → ``after`` (y = ρ(v − z)),
+    projected on the polar of the bounds' recession cone: exactly zero where v did not move,
+    whatever the rounding of the products."""
+    z, z_before = (jnp.clip(it.v, bounds.l, bounds.u) for it in (after, before))
+    return _polar_dy(rho_vec * ((after.v - z) - (before.v - z_before)), bounds)
+
+
 def _primal_candidate(dy, support, settings):
     """Problems that pass the cheap tests of OSQP's primal infeasibility certificate (the
     ``dy`` and ``support`` of :class:`_Norms`)."""
     return (dy > DIVISION_TOL) & (support < -settings.eps_prim_inf * dy)
 
 
-def _dual_candidate(dx, q_dx, in_cone, c, settings):
-    """Problems that pass the cheap tests of OSQP's dual infeasibility certificate (the
-    ``dx``, ``q_dx`` and ``in_cone`` of :class:`_Norms`)."""
-    tol = settings.eps_dual_inf * dx
-    return (dx > DIVISION_TOL) & (q_dx < -c * tol) & (in_cone > 0)
+def _dual_candidate(norms: _Norms, c, settings):
+    """Problems that pass the cheap tests of OSQP's dual infeasibility certificate: δx is not
+    tiny, qᵀδx < 0 and Aδx/E lies in the recession cone of [l, u] (within the tolerance)."""
+    tol = settings.eps_dual_inf * norms.dx
+    in_cone = (norms.adx_max <= tol) & (norms.adx_min >= -tol)
+    return (norms.dx > DIVISION_TOL) & (norms.q_dx < -c * tol) & in_cone
 
 
 def _unless_needed(needed, norm, like):
@@ -636,50 +647,57 @@ def _unless_needed(needed, norm, like):
     return jax.lax.cond(jnp.any(needed), norm, lambda: jnp.full_like(like, jnp.inf))
 
 
-def _norms(data, rho_vec, bounds, before, after, settings) -> _Norms:
-    """The :class:`_Norms` of a chunk ending with the iterates ``before`` → ``after``."""
-    D, E, c = data.scaling
-    z, y = _slack_dual(after.v, rho_vec, bounds)
+def _norms(data, rho_vec, bounds, before, after, settings, kernel: bool) -> _Norms:
+    """The :class:`_Norms` of a chunk ending with the iterates ``before`` → ``after``: one pass
+    over them by XLA or, with ``kernel``, by ``admm_kernel.norms``, then the certificates'
+    products where some problem needs them."""
     Px = _matmul(data.P, after.x)
+    if kernel:
+        step = tuple(admm_kernel.norms(Px, data.A.blocks, data.scaling, rho_vec, bounds, before,
+                                       after, infinity=INFINITY,
+                                       interpret=jax.default_backend() != "gpu"))
+    else:
+        step = _step_norms(data, rho_vec, bounds, before, after, Px)
+    norms = _Norms(*step, aty_dy=None, p_dx=None)
+    if not settings.detect_infeasibility:
+        # Values that pass no certificate's first test (XLA then drops the work behind them).
+        zero = jnp.zeros_like(bounds.q_norm)
+        return norms._replace(dy=zero, support=zero, dx=zero, q_dx=zero, adx_max=zero,
+                              adx_min=zero, aty_dy=zero + jnp.inf, p_dx=zero + jnp.inf)
+    D, _, c = data.scaling
+
+    def aty_dy():
+        return _inf(_a_rmatvec(data.A, _dual_step(before, after, rho_vec, bounds)) / D)
+
+    # The products of the certificates' last tests (Aᵀδy; Pδx, a matrix product in shared
+    # mode) only where some problem passed the cheap ones.
+    return norms._replace(
+        aty_dy=_unless_needed(_primal_candidate(norms.dy, norms.support, settings), aty_dy,
+                              norms.dy),
+        p_dx=_unless_needed(_dual_candidate(norms, c, settings),
+                            lambda: _inf(_matmul(data.P, after.x - before.x) / D), norms.dx))
+
+
+def _step_norms(data, rho_vec, bounds, before, after, Px) -> tuple:
+    """XLA's pass of :func:`_norms`: the fields of :class:`_Norms` but ``aty_dy`` and
+    ``p_dx``, given P̄x of ``after.x``."""
+    D, E, _ = data.scaling
+    z, y = _slack_dual(after.v, rho_vec, bounds)
     Ax = _a_matvec(data.A, after.x)
     Aty = _a_rmatvec(data.A, y)
     dual = Px + bounds.q + Aty
-    if settings.detect_infeasibility:
-        certificates = _certificate_norms(data, rho_vec, bounds, before, after, y, settings)
-    else:       # values that pass no certificate's first test
-        zero = jnp.zeros_like(bounds.q_norm)
-        inf = jnp.full_like(zero, jnp.inf)
-        certificates = (zero, zero, inf, zero, zero, zero, inf)
-    objective = _scaled_objective(bounds, after.x, Px)
-    return _Norms(_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
-                  _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px),
-                  _inf(Aty), *certificates, objective)
-
-
-def _certificate_norms(data, rho_vec, bounds, before, after, y, settings) -> tuple:
-    """The norms of OSQP's infeasibility certificates, from the last iteration's steps
-    ``before`` → ``after`` (y: the dual of ``after``): the ``dy`` … ``p_dx`` of
-    :class:`_Norms`."""
-    D, E, c = data.scaling
     delta_x = after.x - before.x
-    dy = _polar_dy(y - _slack_dual(before.v, rho_vec, bounds)[1], bounds)
+    dy = _dual_step(before, after, rho_vec, bounds)
     upper_inf, lower_inf = _recession(bounds)
-    dy_norm = _inf(E * dy)
     support = jnp.sum(jnp.where(upper_inf, 0.0, bounds.u) * jnp.maximum(dy, 0.0)
                       + jnp.where(lower_inf, 0.0, bounds.l) * jnp.minimum(dy, 0.0), axis=0)
-    dx_norm = _inf(D * delta_x)
-    tol = settings.eps_dual_inf * dx_norm
     Adx = _a_matvec(data.A, delta_x) / E
-    in_cone = jnp.all((upper_inf | (Adx <= tol)) & (lower_inf | (Adx >= -tol)),
-                      axis=0).astype(dy_norm.dtype)
-    q_dx = jnp.sum(bounds.q * delta_x, axis=0)
-    # The products of the certificates' last tests (Aᵀδy; Pδx, a matrix product in shared
-    # mode) only where some problem passed the cheap ones.
-    aty_dy = _unless_needed(_primal_candidate(dy_norm, support, settings),
-                            lambda: _inf(_a_rmatvec(data.A, dy) / D), dy_norm)
-    p_dx = _unless_needed(_dual_candidate(dx_norm, q_dx, in_cone, c, settings),
-                          lambda: _inf(_matmul(data.P, delta_x) / D), dx_norm)
-    return dy_norm, support, aty_dy, dx_norm, q_dx, in_cone, p_dx
+    adx_max = jnp.max(jnp.where(upper_inf, -jnp.inf, Adx), axis=0)
+    adx_min = jnp.min(jnp.where(lower_inf, jnp.inf, Adx), axis=0)
+    return (_inf((Ax - z) / E), _inf(dual / D), _inf(Ax / E), _inf(z / E), _inf(Px / D),
+            _inf(Aty / D), _inf(Ax - z), _inf(Ax), _inf(z), _inf(dual), _inf(Px), _inf(Aty),
+            _inf(E * dy), support, _inf(D * delta_x), jnp.sum(bounds.q * delta_x, axis=0),
+            adx_max, adx_min, _scaled_objective(bounds, after.x, Px))
 
 
 def _check(norms: _Norms, bounds, c, settings) -> _Check:
@@ -696,7 +714,7 @@ def _check(norms: _Norms, bounds, c, settings) -> _Check:
                                             bounds.scaled_q_norm) + DIVISION_TOL)
     primal_infeasible = (_primal_candidate(norms.dy, norms.support, settings)
                          & (norms.aty_dy < settings.eps_prim_inf * norms.dy))
-    dual_infeasible = (_dual_candidate(norms.dx, norms.q_dx, norms.in_cone, c, settings)
+    dual_infeasible = (_dual_candidate(norms, c, settings)
                        & (norms.p_dx < c * settings.eps_dual_inf * norms.dx))
     return _Check(prim_res, dual_res, converged, prim / (dual + DIVISION_TOL), primal_infeasible,
                   dual_infeasible)
@@ -792,7 +810,7 @@ def _chunk(data: _Data, kkt_inv, rho_vec, bounds: _Bounds, it: _Iterate, running
     before = jax.lax.fori_loop(0, steps - 1, one, start, unroll=settings.unroll)
     after, _ = one(steps - 1, before)
     return _masked(running, after, it), _norms(data, rho_vec, bounds, before[0], after,
-                                               settings)
+                                               settings, kernel)
 
 
 def _run(problem: _Problem, loop: _Loop, settings: Settings, shared: bool,

@@ -167,3 +167,149 @@ def step(x_tilde: jax.Array, blocks: jax.Array, rho_vec: jax.Array, bounds, it, 
         interpret=interpret)(*entries, planes(x_tilde, c), planes(it.x, c), planes(it.v, r),
                              planes(bounds.q, c), planes(bounds.l, r), planes(bounds.u, r))
     return (x.reshape(k * c, batch), v.reshape(k * r, batch)), rhs.reshape(k * c, batch)
+
+
+# ---------------------------------------------------------------------------------------------
+# The check's norms.
+
+NORMS = 19                # the fields of admm._Norms that :func:`norms` gives (all but two)
+NORMS_BLOCK = 256         # problems per program
+NORMS_WARPS = 4
+
+
+def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_ref, v_ref,
+                  v_before_ref, l_ref, u_ref, out_ref, *, batch: int, infinity: float):
+    """One program: the norms of ``block`` problems (columns past ``batch`` are neither read
+    nor written), a loop over the K diagonal blocks of A. Vector refs are [K, width, block]
+    views; ``a_ref`` [K, r, c] (shared) or [K, r, c, block]; ``rho_ref`` and ``e_ref`` [K, r]
+    or [K, r, block], ``d_ref`` [K, c] or [K, c, block]; ``out_ref`` [NORMS, block]."""
+    k_blocks, r, c = a_ref.shape[:3]
+    block = out_ref.shape[-1]
+    inside = pl.program_id(0) * block + jnp.arange(block) < batch
+
+    def plane(ref, *index):
+        return pallas_triton.load(ref.at[(*index, slice(None))], mask=inside, other=0.0)
+
+    def entry(ref, *index):                        # a shared scalar or a batched plane
+        return ref[index] if ref.ndim == len(index) else plane(ref, *index)
+
+    def one(k, norms):
+        (primal, dual, ax_norm, z_norm, px_norm, aty_norm, scaled_primal, scaled_ax, scaled_z,
+         scaled_dual, scaled_px, scaled_aty, dy_norm, support, dx_norm, q_dx, adx_max,
+         adx_min, objective) = norms
+        entries = [[entry(a_ref, k, _index(i), _index(j)) for j in range(c)] for i in range(r)]
+
+        def a(i, j):
+            return entries[i][j]
+
+        def load(ref, width):
+            return [plane(ref, k, _index(i)) for i in range(width)]
+
+        x, x_before, px, q = (load(ref, c) for ref in (x_ref, x_before_ref, px_ref, q_ref))
+        v, v_before, l, u = (load(ref, r) for ref in (v_ref, v_before_ref, l_ref, u_ref))
+        d = [entry(d_ref, k, _index(j)) for j in range(c)]
+        e = [entry(e_ref, k, _index(i)) for i in range(r)]
+        rho = [entry(rho_ref, k, _index(i)) for i in range(r)]
+        z, z_before = _slack(v, l, u), _slack(v_before, l, u)
+        y = [rho[i] * (v[i] - z[i]) for i in range(r)]
+        dx = [x[j] - x_before[j] for j in range(c)]
+        ax, adx = _times_a(a, x, r, c), _times_a(a, dx, r, c)
+        aty = _times_a_transposed(a, y, r, c)
+        for i in range(r):
+            residual = ax[i] - z[i]
+            primal = jnp.maximum(primal, jnp.abs(residual / e[i]))
+            ax_norm = jnp.maximum(ax_norm, jnp.abs(ax[i] / e[i]))
+            z_norm = jnp.maximum(z_norm, jnp.abs(z[i] / e[i]))
+            scaled_primal = jnp.maximum(scaled_primal, jnp.abs(residual))
+            scaled_ax = jnp.maximum(scaled_ax, jnp.abs(ax[i]))
+            scaled_z = jnp.maximum(scaled_z, jnp.abs(z[i]))
+            upper_inf, lower_inf = u[i] >= infinity, l[i] <= -infinity
+            # δy = ρ((v − z) − (v₀ − z₀)) on the polar of the recession cone (admm._dual_step)
+            step = rho[i] * ((v[i] - z[i]) - (v_before[i] - z_before[i]))
+            dy = jnp.where(upper_inf & lower_inf, 0.0,
+                           jnp.where(upper_inf, jnp.minimum(step, 0.0),
+                                     jnp.where(lower_inf, jnp.maximum(step, 0.0), step)))
+            dy_norm = jnp.maximum(dy_norm, jnp.abs(e[i] * dy))
+            support = support + (jnp.where(upper_inf, 0.0, u[i]) * jnp.maximum(dy, 0.0)
+                                 + jnp.where(lower_inf, 0.0, l[i]) * jnp.minimum(dy, 0.0))
+            scaled_adx = adx[i] / e[i]
+            adx_max = jnp.maximum(adx_max, jnp.where(upper_inf, -jnp.inf, scaled_adx))
+            adx_min = jnp.minimum(adx_min, jnp.where(lower_inf, jnp.inf, scaled_adx))
+        for j in range(c):
+            residual = px[j] + q[j] + aty[j]
+            dual = jnp.maximum(dual, jnp.abs(residual / d[j]))
+            px_norm = jnp.maximum(px_norm, jnp.abs(px[j] / d[j]))
+            aty_norm = jnp.maximum(aty_norm, jnp.abs(aty[j] / d[j]))
+            scaled_dual = jnp.maximum(scaled_dual, jnp.abs(residual))
+            scaled_px = jnp.maximum(scaled_px, jnp.abs(px[j]))
+            scaled_aty = jnp.maximum(scaled_aty, jnp.abs(aty[j]))
+            dx_norm = jnp.maximum(dx_norm, jnp.abs(d[j] * dx[j]))
+            q_dx = q_dx + q[j] * dx[j]
+            objective = objective + (0.5 * x[j] * px[j] + q[j] * x[j])
+        return (primal, dual, ax_norm, z_norm, px_norm, aty_norm, scaled_primal, scaled_ax,
+                scaled_z, scaled_dual, scaled_px, scaled_aty, dy_norm, support, dx_norm, q_dx,
+                adx_max, adx_min, objective)
+
+    zero = jnp.zeros((block,), out_ref.dtype)
+    start = [zero] * 16 + [zero - jnp.inf, zero + jnp.inf, zero]
+    for index, values in enumerate(jax.lax.fori_loop(0, k_blocks, one, tuple(start))):
+        pallas_triton.store(out_ref.at[_index(index), :], values, mask=inside)
+
+
+@functools.partial(jax.jit, static_argnames=("infinity", "interpret", "block", "warps"))
+def norms(px: jax.Array, blocks: jax.Array, scaling, rho_vec: jax.Array, bounds, before,
+          after, *, infinity: float, interpret: bool = False, block: int = NORMS_BLOCK,
+          warps: int = NORMS_WARPS) -> jax.Array:
+    """What a check needs of a chunk's last step ``before`` → ``after`` in one pass: each
+    problem's (column's) norms and sums of ``admm._Norms`` but the two products that only the
+    infeasibility certificates' last tests need, in the order of its fields.
+
+    Args:
+      px: [n, B] P̄x of ``after.x`` (a matrix product, XLA's).
+      blocks: [K, r, c, 1 | B] the scaled diagonal blocks of Ā.
+      scaling: ``admm._Scaling``: D [n, 1 | B] and E [m, 1 | B].
+      rho_vec: [m, 1 | B] per-row ρ.
+      bounds: ``admm._Bounds``: q̄ [n, B], l̄ and ū [m, B].
+      before, after: ``admm._Iterate``: x [n, B] and v [m, B] of the last step.
+      infinity: bounds at or beyond ±infinity are infinite. interpret, block, warps: as in
+        :func:`step`.
+
+    Returns:
+      [NORMS, B]: the 12 residual norms, then ‖Eδy‖∞ of δy projected on the polar of the
+      bounds' recession cone, uᵀ(δy)₊ + lᵀ(δy)₋, ‖Dδx‖∞, q̄ᵀδx, the largest Āδx/E over rows
+      with a finite upper bound and the smallest over rows with a finite lower bound, and the
+      scaled objective ½xᵀP̄x + q̄ᵀx. Maxima are exact; the sums are summed in another order
+      than XLA's, so they agree with ``admm``'s to float32 rounding.
+    """
+    k, r, c, _ = blocks.shape
+    batch = after.x.shape[1]
+
+    def planes(a, width):                                   # [K·width, B'] -> [K, width, B']
+        return a.reshape(k, width, a.shape[-1])
+
+    def columns(width):
+        return pl.BlockSpec((k, width, block), lambda p: (0, 0, p))
+
+    def entries(a, width):                                  # [K, width] shared, else planes
+        a = planes(a, width)
+        if a.shape[-1] == 1:
+            return a[..., 0], pl.BlockSpec((k, width), lambda p: (0, 0))
+        return a, columns(width)
+
+    if blocks.shape[-1] == 1:
+        a, a_spec = blocks[..., 0], pl.BlockSpec((k, r, c), lambda p: (0, 0, 0))
+    else:
+        a, a_spec = blocks, pl.BlockSpec((k, r, c, block), lambda p: (0, 0, 0, p))
+    (rho, rho_spec), (d, d_spec), (e, e_spec) = (
+        entries(rho_vec, r), entries(scaling.D, c), entries(scaling.E, r))
+    vectors = [planes(px, c), planes(after.x, c), planes(before.x, c), planes(bounds.q, c),
+               planes(after.v, r), planes(before.v, r), planes(bounds.l, r),
+               planes(bounds.u, r)]
+    return pl.pallas_call(
+        functools.partial(_norms_kernel, batch=batch, infinity=infinity),
+        out_shape=jax.ShapeDtypeStruct((NORMS, batch), after.x.dtype),
+        grid=(pl.cdiv(batch, block),),
+        in_specs=[a_spec, rho_spec, d_spec, e_spec, *[columns(c)] * 4, *[columns(r)] * 4],
+        out_specs=pl.BlockSpec((NORMS, block), lambda p: (0, p)),
+        compiler_params=pallas_triton.CompilerParams(num_warps=warps, num_stages=1),
+        interpret=interpret)(a, rho, d, e, *vectors)

@@ -1,6 +1,6 @@
-"""The Pallas step kernel (run in Pallas's interpreter on the CPU): the iterate and right-hand
-side of the solver's XLA iteration, the same chunks and solutions (those of OSQP), and clear
-refusals."""
+"""The Pallas kernels (run in Pallas's interpreter on the CPU): the step kernel's iterate and
+right-hand side are those of the solver's XLA iteration, the norms kernel's those of XLA's
+check, and with both the chunks and solutions are the same (those of OSQP); clear refusals."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -55,6 +55,25 @@ def test_the_kernel_makes_the_iterate_and_next_right_hand_side_of_the_solvers_st
         assert got.shape == expected.shape
         np.testing.assert_allclose(got, expected, rtol=0,
                                    atol=1e-6 * float(jnp.abs(expected).max()))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_the_norms_kernel_makes_the_checks_norms_of_xlas_pass(batched):
+    """The check's norms of a step (40 problems in programs of 16, a quarter of the rows with
+    an infinite bound on one side, A, ρ and the scaling shared or batched): the kernel's are
+    XLA's, field by field, to float32 rounding."""
+    kkt_inv, data, rho_vec, bounds, it = random_chunk(np.random.default_rng(3), batched=batched)
+    after = admm._admm_step(data, kkt_inv, rho_vec, bounds, it, admm.Settings())
+    Px = admm._matmul(data.P, after.x)
+    want = admm._step_norms(data, rho_vec, bounds, it, after, Px)
+    got = admm_kernel.norms(Px, data.A.blocks, data.scaling, rho_vec, bounds, it, after,
+                            infinity=admm.INFINITY, interpret=True, block=16)
+    assert got.shape == (admm_kernel.NORMS, 40) == (len(want), 40)
+    for name, values, expected in zip(admm._Norms._fields[:admm_kernel.NORMS], got, want,
+                                      strict=True):
+        assert np.all(np.isfinite(expected)), name
+        np.testing.assert_allclose(values, expected, rtol=0,
+                                   atol=1e-6 * float(jnp.abs(expected).max()), err_msg=name)
 
 
 def test_a_chunk_with_the_kernel_is_the_chunk_of_xla_iterations():
