@@ -9,7 +9,7 @@ and under the 80 ms budget; the exhaustive-search check); on a GPU the dataset g
 leave it out); then, unless ``--no-numerics``, the QP solver's numerics (one batch on each
 platform at hand in float32 and float64, on a GPU also with each tensor-core matmul algorithm)
 and one expansion's rollouts cold and warm-started from the parent. On a GPU the QP part
-also times the iterations as XLA operations against the Pallas step kernel
+also times the chunks as XLA operations against the Pallas kernels
 (``admm.Settings.iteration_kernel``) on the same QPs, at batch 1,920 and at the largest.
 
 On a GPU the long compiles of every part (the QP benchmark's builds and solves, each planner
@@ -175,7 +175,7 @@ def main(args) -> None:
         for name, batch in (("kernel_profile", 1920), ("kernel_profile_largest", max(batches))):
             qp[name] = part(name, lambda batch=batch: _kernel_profile(setup, batch))
             bench_profile.print_profile(qp[name])
-        print("iterations as XLA operations against the Pallas step kernel (the same QPs):",
+        print("chunks as XLA operations against the Pallas kernels (the same QPs):",
               flush=True)
         qp["iteration_kernels"] = part("iteration_kernels", lambda: bench_qp.iteration_kernels(
             setup, (1920, max(batches)), repeats=args.repeats))

@@ -54,7 +54,7 @@ DIVISION_TOL = 1e-30
 MIN_TAIL = 8              # a tail of fewer problems is not split off again (launch-bound)
 # A level of at least this many problems is bandwidth-bound on a GPU (below it an iteration costs
 # about the same whatever the size): its tail is Settings.large_tail_fraction, and
-# iteration_kernel='auto' runs admm_kernel.step there.
+# iteration_kernel='auto' runs the kernels of admm_kernel there.
 LARGE_BATCH = 16384
 # Values of Settings.matmul_precision: JAX's precision levels and its dot-algorithm presets.
 MATMUL_PRECISIONS = ("default", "high", "highest",
@@ -120,13 +120,14 @@ class Settings:
         name of a ``jax.lax.DotAlgorithmPreset`` that the device supports, e.g. on a GPU
         'BF16_BF16_F32_X3' (three bfloat16 tensor-core passes, about 1e-5), 'BF16_BF16_F32_X6'
         or 'TF32_TF32_F32_X3' (about float32's accuracy, on tensor cores).
-      iteration_kernel: how an iteration runs: 'xla' (one XLA operation after another),
-        'pallas' (the KKT product, then one kernel for the rest, :func:`admm_kernel.step`:
-        a ``BlockDiagonal`` A, float32; on a device other than a GPU it runs in Pallas's
-        interpreter, for tests) or 'auto' (the default: 'pallas' on a GPU for a level of at
-        least ``LARGE_BATCH`` problems with a ``BlockDiagonal`` A, else 'xla'). On an H200
-        at 122,880 QPs the kernel makes a chunk of ten iterations and the check 1.14× faster;
-        at a few thousand QPs an iteration is launch-bound and it does not pay.
+      iteration_kernel: how a chunk runs: 'xla' (one XLA operation after another), 'pallas'
+        (an iteration is the KKT product, then one kernel for the rest,
+        :func:`admm_kernel.step`, and the check's norms are one kernel,
+        :func:`admm_kernel.norms`: a ``BlockDiagonal`` A, float32; on a device other than a
+        GPU they run in Pallas's interpreter, for tests) or 'auto' (the default: 'pallas' on
+        a GPU for a level of at least ``LARGE_BATCH`` problems with a ``BlockDiagonal`` A,
+        else 'xla'). On an H200 at 245,760 QPs the kernels make a solve 1.27× faster; at a
+        few thousand QPs a chunk is launch-bound and they do not pay.
     """
 
     eps_abs: float = 1e-3

@@ -1,28 +1,32 @@
-"""The element-wise part of an ADMM iteration as one GPU kernel (Pallas on Triton).
+"""The element-wise parts of an ADMM chunk as GPU kernels (Pallas on Triton).
 
 Run by XLA, an iteration of :mod:`mpc_jax.admm` is a chain of kernels: the right-hand side
 (the clip, the Aᵀ product), the KKT product, the A product and the updates, each of which reads
 its operands from and writes its result to the device memory. At large batches the chain is
 memory-bound, and XLA's fusions move about twice the bytes the arithmetic needs. Here an
 iteration is two kernels: the KKT product x̃ = K̃ rhs (XLA's, a cuBLAS product), then
-:func:`step`, which reads x̃, the iterate and the bounds once and writes the new iterate and the
-next iteration's right-hand side. On an H200 (JAX 0.11.2, batch 122,880, 192 variables and
-320 rows) it runs at 2.2 TB/s, as fast as a plain copy of the same bytes there, against 1.4–1.5
-TB/s for XLA's fusions of the same arithmetic, and a chunk of ten iterations and the check takes
-9.1 ms against 10.3 ms. At the planner's batches (a few thousand QPs) the iteration is
-launch-bound and the kernel buys nothing, so ``admm.Settings.iteration_kernel='auto'`` uses it
-only from ``admm.LARGE_BATCH`` problems up.
+:func:`step`, which reads x̃, the iterate and the bounds once and writes the new iterate (over
+the old one) and the next iteration's right-hand side. On an H200 (JAX 0.11.2, batch 122,880,
+192 variables and 320 rows) it runs at 2.2 TB/s, as fast as a plain copy of the same bytes
+there, against 1.4–1.5 TB/s for XLA's fusions of the same arithmetic. The check that ends a
+chunk is P̄x (XLA's product), then :func:`norms`, one pass over the last step for every norm
+and sum the termination test, the ρ update and the infeasibility certificates need: 0.5 ms at
+245,760 QPs on the H200, where XLA's reductions took about 3.9 ms. At the planner's batches (a
+few thousand QPs) the chunk is launch-bound and the kernels buy nothing, so
+``admm.Settings.iteration_kernel='auto'`` uses them only from ``admm.LARGE_BATCH`` problems up.
 
 Layout. With A = blockdiag(Ā_0, …, Ā_{K-1}) of blocks [r, c], variable j of block k is
 x[k·c + j] and row i of block k is v[k·r + i]; the vectors are [K, width, B] (a free reshape of
-the [K·width, B] vectors) and a program takes one block k and ``block`` problems (columns),
-whose r + c planes of each vector are contiguous [block] rows. The A products are then
+the [K·width, B] vectors). A program of :func:`step` takes one block k and ``block`` problems
+(columns), whose r + c planes of each vector are contiguous [block] rows; one of :func:`norms`
+takes ``block`` problems and loops over the K blocks. The A products are then
 2·r·c multiply-adds of planes by the block's entries (scalars when A is shared, planes when it
 is batched). Any K, r, c; float32.
 
-The arithmetic is that of ``admm._admm_step`` and ``admm._rhs`` term by term and in the same
-order, so the results agree with XLA's to float32 rounding (bit for bit in Pallas's interpreter
-on a CPU, which the tests use).
+The arithmetic is that of ``admm._admm_step`` and ``admm._rhs`` (and of ``admm._step_norms``)
+term by term and in the same order, so the results agree with XLA's to float32 rounding: bit
+for bit for the step on a CPU (Pallas's interpreter, which the tests use) and on H100 and H200
+GPUs; the norms' sums are summed in another order.
 """
 
 from __future__ import annotations
@@ -173,8 +177,6 @@ def step(x_tilde: jax.Array, blocks: jax.Array, rho_vec: jax.Array, bounds, it, 
 # The check's norms.
 
 NORMS = 19                # the fields of admm._Norms that :func:`norms` gives (all but two)
-NORMS_BLOCK = 256         # problems per program
-NORMS_WARPS = 4
 
 
 def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_ref, v_ref,
@@ -258,8 +260,8 @@ def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_r
 
 @functools.partial(jax.jit, static_argnames=("infinity", "interpret", "block", "warps"))
 def norms(px: jax.Array, blocks: jax.Array, scaling, rho_vec: jax.Array, bounds, before,
-          after, *, infinity: float, interpret: bool = False, block: int = NORMS_BLOCK,
-          warps: int = NORMS_WARPS) -> jax.Array:
+          after, *, infinity: float, interpret: bool = False, block: int = BLOCK,
+          warps: int = WARPS) -> jax.Array:
     """What a check needs of a chunk's last step ``before`` → ``after`` in one pass: each
     problem's (column's) norms and sums of ``admm._Norms`` but the two products that only the
     infeasibility certificates' last tests need, in the order of its fields.

@@ -39,4 +39,4 @@ solver:                            # mpc_jax.admm.Settings (OSQP's names)
   large_tail_fraction: 0.5         # the tail fraction of a level of at least 16,384 QPs
   unroll: false
   matmul_precision: highest
-  iteration_kernel: auto           # auto (the Pallas step kernel on a GPU from 16,384 QPs), xla or pallas
+  iteration_kernel: auto           # auto (the Pallas step and norms kernels on a GPU from 16,384 QPs), xla or pallas
