@@ -551,9 +551,9 @@ def iteration_kernels(setup: MPCSetup, batches=(1920, 122880), repeats: int = 5,
                       seed: int = 0) -> list[dict]:
     """The solver's iterations as XLA operations against ``admm.Settings.iteration_kernel``
     'pallas' (``admm_kernel.step`` after the KKT product, ``admm_kernel.norms`` in the checks)
-    on the same rollout QPs, timed in
-    turns: QP/s of each, the ratio, and the largest difference of the two solutions' P̃
-    (relative) and iterations. Batches the kernel cannot run get a row with the error."""
+    on the same rollout QPs, timed in turns: QP/s of each, the ratio, and the largest
+    difference of the two solutions' P̃ (relative) and iterations. Batches the kernels cannot
+    run get a row with the error."""
     settings = dataclasses.asdict(setup.solver)
     solves = {kernel: jit_solve(dict(settings, iteration_kernel=kernel))
               for kernel in ("xla", "pallas")}
