@@ -122,6 +122,34 @@ def test_a_solve_with_the_kernel_meets_osqps_optimum():
         assert abs(float(kernel.objective[i]) - float(plain.objective[i])) <= 2e-3 * scale
 
 
+def test_with_the_kernels_infeasible_and_unbounded_qps_get_their_certificates():
+    """Friction pyramids (16 blocks of 5 × 3) in shared mode: two QPs whose first block also
+    asks f_z ≤ −1 (with |f_x| ≤ 0.6 f_z, primal infeasible), two with no cost on the first f_z
+    and a negative linear one (the pyramid's axis is a ray: unbounded), two feasible. The
+    kernels' checks give each its status at the check XLA's do."""
+    rng = np.random.default_rng(4)
+    blocks, rows, cols = 16, 5, 3
+    n = blocks * cols
+    block = np.array([[1, 0, -0.6], [-1, 0, -0.6], [0, 1, -0.6], [0, -1, -0.6], [0, 0, 1.0]])
+    A = BlockDiagonal(jnp.asarray(np.broadcast_to(block, (blocks, rows, cols)), jnp.float32))
+    P = np.eye(n)
+    P[2, 2] = 0.0                                        # the first block's f_z costs nothing
+    q = rng.standard_normal((6, n))
+    q[:, 2] = [1.0, 1.0, 1.0, 1.0, -1.0, -1.0]
+    l = np.tile(np.r_[[-np.inf] * 4, 0.0], (6, blocks))
+    u = np.tile(np.r_[[0.0] * 4, 2.0], (6, blocks))
+    u[:, 4] = [2.0, 2.0, -1.0, -1.0, np.inf, np.inf]
+    l[2:4, 4] = -np.inf
+    want = [admm.Status.SOLVED] * 2 + [admm.Status.PRIMAL_INFEASIBLE] * 2 + [
+        admm.Status.DUAL_INFEASIBLE] * 2
+    f32 = [np.asarray(a, np.float32) for a in (P, q, l, u)]
+    solutions = [admm.solve(f32[0], f32[1], A, f32[2], f32[3], iteration_kernel=kernel,
+                            max_iter=2000) for kernel in ("pallas", "xla")]
+    for solution in solutions:
+        np.testing.assert_array_equal(solution.status, want)
+    np.testing.assert_array_equal(solutions[0].iterations, solutions[1].iterations)
+
+
 def test_the_kernel_is_refused_where_it_cannot_run_and_auto_falls_back():
     rng = np.random.default_rng(2)
     P = np.eye(48, dtype=np.float32)
