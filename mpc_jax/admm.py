@@ -659,7 +659,8 @@ def _norms(data, rho_vec, bounds, before, after, settings, kernel: bool) -> _Nor
                                        interpret=jax.default_backend() != "gpu"))
     else:
         step = _step_norms(data, rho_vec, bounds, before, after, Px)
-    norms = _Norms(*step, aty_dy=None, p_dx=None)
+    norms = _Norms(**dict(zip(admm_kernel.NORM_FIELDS, step, strict=True)), aty_dy=None,
+                   p_dx=None)
     if not settings.detect_infeasibility:
         # Values that pass no certificate's first test (XLA then drops the work behind them).
         zero = jnp.zeros_like(bounds.q_norm)

@@ -176,7 +176,11 @@ def step(x_tilde: jax.Array, blocks: jax.Array, rho_vec: jax.Array, bounds, it, 
 # ---------------------------------------------------------------------------------------------
 # The check's norms.
 
-NORMS = 19                # the fields of admm._Norms that :func:`norms` gives (all but two)
+# The fields of admm._Norms that :func:`norms` gives (all but the last two), in their order.
+NORM_FIELDS = ("primal", "dual", "ax", "z", "px", "aty", "scaled_primal", "scaled_ax",
+               "scaled_z", "scaled_dual", "scaled_px", "scaled_aty", "dy", "support", "dx",
+               "q_dx", "adx_max", "adx_min", "objective")
+NORMS = len(NORM_FIELDS)
 
 
 def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_ref, v_ref,
@@ -196,9 +200,16 @@ def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_r
         return ref[index] if ref.ndim == len(index) else plane(ref, *index)
 
     def one(k, norms):
-        (primal, dual, ax_norm, z_norm, px_norm, aty_norm, scaled_primal, scaled_ax, scaled_z,
-         scaled_dual, scaled_px, scaled_aty, dy_norm, support, dx_norm, q_dx, adx_max,
-         adx_min, objective) = norms
+        norms = dict(norms)
+
+        def largest(name, values):
+            norms[name] = jnp.maximum(norms[name], values)
+
+        def residual_norms(named, scale):          # ‖·/scale‖∞ and ‖·‖∞ (``scaled_``)
+            for name, values in named:
+                largest(name, jnp.abs(values / scale))
+                largest("scaled_" + name, jnp.abs(values))
+
         entries = [[entry(a_ref, k, _index(i), _index(j)) for j in range(c)] for i in range(r)]
 
         def a(i, j):
@@ -218,44 +229,35 @@ def _norms_kernel(a_ref, rho_ref, d_ref, e_ref, px_ref, x_ref, x_before_ref, q_r
         ax, adx = _times_a(a, x, r, c), _times_a(a, dx, r, c)
         aty = _times_a_transposed(a, y, r, c)
         for i in range(r):
-            residual = ax[i] - z[i]
-            primal = jnp.maximum(primal, jnp.abs(residual / e[i]))
-            ax_norm = jnp.maximum(ax_norm, jnp.abs(ax[i] / e[i]))
-            z_norm = jnp.maximum(z_norm, jnp.abs(z[i] / e[i]))
-            scaled_primal = jnp.maximum(scaled_primal, jnp.abs(residual))
-            scaled_ax = jnp.maximum(scaled_ax, jnp.abs(ax[i]))
-            scaled_z = jnp.maximum(scaled_z, jnp.abs(z[i]))
+            residual_norms((("primal", ax[i] - z[i]), ("ax", ax[i]), ("z", z[i])), e[i])
             upper_inf, lower_inf = u[i] >= infinity, l[i] <= -infinity
             # δy = ρ((v − z) − (v₀ − z₀)) on the polar of the recession cone (admm._dual_step)
             step = rho[i] * ((v[i] - z[i]) - (v_before[i] - z_before[i]))
             dy = jnp.where(upper_inf & lower_inf, 0.0,
                            jnp.where(upper_inf, jnp.minimum(step, 0.0),
                                      jnp.where(lower_inf, jnp.maximum(step, 0.0), step)))
-            dy_norm = jnp.maximum(dy_norm, jnp.abs(e[i] * dy))
-            support = support + (jnp.where(upper_inf, 0.0, u[i]) * jnp.maximum(dy, 0.0)
-                                 + jnp.where(lower_inf, 0.0, l[i]) * jnp.minimum(dy, 0.0))
+            largest("dy", jnp.abs(e[i] * dy))
+            norms["support"] = norms["support"] + (
+                jnp.where(upper_inf, 0.0, u[i]) * jnp.maximum(dy, 0.0)
+                + jnp.where(lower_inf, 0.0, l[i]) * jnp.minimum(dy, 0.0))
             scaled_adx = adx[i] / e[i]
-            adx_max = jnp.maximum(adx_max, jnp.where(upper_inf, -jnp.inf, scaled_adx))
-            adx_min = jnp.minimum(adx_min, jnp.where(lower_inf, jnp.inf, scaled_adx))
+            largest("adx_max", jnp.where(upper_inf, -jnp.inf, scaled_adx))
+            norms["adx_min"] = jnp.minimum(norms["adx_min"],
+                                           jnp.where(lower_inf, jnp.inf, scaled_adx))
         for j in range(c):
-            residual = px[j] + q[j] + aty[j]
-            dual = jnp.maximum(dual, jnp.abs(residual / d[j]))
-            px_norm = jnp.maximum(px_norm, jnp.abs(px[j] / d[j]))
-            aty_norm = jnp.maximum(aty_norm, jnp.abs(aty[j] / d[j]))
-            scaled_dual = jnp.maximum(scaled_dual, jnp.abs(residual))
-            scaled_px = jnp.maximum(scaled_px, jnp.abs(px[j]))
-            scaled_aty = jnp.maximum(scaled_aty, jnp.abs(aty[j]))
-            dx_norm = jnp.maximum(dx_norm, jnp.abs(d[j] * dx[j]))
-            q_dx = q_dx + q[j] * dx[j]
-            objective = objective + (0.5 * x[j] * px[j] + q[j] * x[j])
-        return (primal, dual, ax_norm, z_norm, px_norm, aty_norm, scaled_primal, scaled_ax,
-                scaled_z, scaled_dual, scaled_px, scaled_aty, dy_norm, support, dx_norm, q_dx,
-                adx_max, adx_min, objective)
+            residual_norms((("dual", px[j] + q[j] + aty[j]), ("px", px[j]), ("aty", aty[j])),
+                           d[j])
+            largest("dx", jnp.abs(d[j] * dx[j]))
+            norms["q_dx"] = norms["q_dx"] + q[j] * dx[j]
+            norms["objective"] = norms["objective"] + (0.5 * x[j] * px[j] + q[j] * x[j])
+        return norms
 
     zero = jnp.zeros((block,), out_ref.dtype)
-    start = [zero] * 16 + [zero - jnp.inf, zero + jnp.inf, zero]
-    for index, values in enumerate(jax.lax.fori_loop(0, k_blocks, one, tuple(start))):
-        pallas_triton.store(out_ref.at[_index(index), :], values, mask=inside)
+    start = dict.fromkeys(NORM_FIELDS, zero) | {"adx_max": zero - jnp.inf,
+                                                "adx_min": zero + jnp.inf}
+    result = jax.lax.fori_loop(0, k_blocks, one, start)
+    for index, name in enumerate(NORM_FIELDS):
+        pallas_triton.store(out_ref.at[_index(index), :], result[name], mask=inside)
 
 
 @functools.partial(jax.jit, static_argnames=("infinity", "interpret", "block", "warps"))

@@ -69,7 +69,8 @@ def test_the_norms_kernel_makes_the_checks_norms_of_xlas_pass(batched):
     got = admm_kernel.norms(Px, data.A.blocks, data.scaling, rho_vec, bounds, it, after,
                             infinity=admm.INFINITY, interpret=True, block=16)
     assert got.shape == (admm_kernel.NORMS, 40) == (len(want), 40)
-    for name, values, expected in zip(admm._Norms._fields[:admm_kernel.NORMS], got, want,
+    assert admm._Norms._fields[:admm_kernel.NORMS] == admm_kernel.NORM_FIELDS
+    for name, values, expected in zip(admm_kernel.NORM_FIELDS, got, want,
                                       strict=True):
         assert np.all(np.isfinite(expected)), name
         np.testing.assert_allclose(values, expected, rtol=0,
