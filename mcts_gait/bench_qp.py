@@ -291,7 +291,11 @@ def control_loop_latency(setup: MPCSetup, ticks: int = 60) -> dict:
 def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 0,
               **solver) -> dict:
     """Where the time of one batch goes: setup (scaling + factorisation), per-iteration time,
-    and the time lost to stragglers (the batch runs until its slowest problem stops).
+    and the time lost to stragglers (the batch runs until its slowest problem stops):
+    ``ms_if_all_stopped_at_median`` is the setup and the median's iterations of the whole
+    batch; ``ms_at_mean_iterations`` the setup and the mean's, what the batch would take if
+    every problem cost only its own iterations at the full batch's per-QP rate (the tails'
+    levels at their best: their iterations in smaller batches at the same cost a problem).
 
     Timed with fixed iteration counts (tolerances that never trigger, ρ fixed): the setup is the
     intercept and the per-iteration time the slope of time against iterations (its share of
@@ -319,6 +323,7 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
     solution = solve(qps)
     iterations = np.asarray(solution.iterations)
     at_median = setup_time + float(np.median(iterations)) * per_iteration
+    at_mean = setup_time + float(np.mean(iterations)) * per_iteration
     n, m = qps.q.shape[-1], qps.l.shape[-1]
     iteration_bytes = (3 * n + 4 * m) * 4 * batch
     return {"batch": batch, "solver": solver, "solve_ms": 1e3 * total, "setup_ms": 1e3 * setup_time,
@@ -327,7 +332,9 @@ def breakdown(setup: MPCSetup, batch: int = 1920, repeats: int = 5, seed: int = 
             "iterations_median": float(np.median(iterations)),
             "iterations_p99": float(np.percentile(iterations, 99)),
             "iterations_max": int(iterations.max()),
+            "iterations_mean": float(np.mean(iterations)),
             "ms_if_all_stopped_at_median": 1e3 * at_median,
+            "ms_at_mean_iterations": 1e3 * at_mean,
             "straggler_share": max(total - at_median, 0.0) / total,
             "setup_share": setup_time / total}
 
@@ -619,7 +626,9 @@ def print_breakdown(row: dict) -> None:
           f"{row['iterations_median']:.0f}, p99 {row['iterations_p99']:.0f}, max "
           f"{row['iterations_max']}); stopped at the median it would take "
           f"{row['ms_if_all_stopped_at_median']:.2f} ms (stragglers "
-          f"{100 * row['straggler_share']:.0f} %); an iteration moves at least "
+          f"{100 * row['straggler_share']:.0f} %), with every problem's own iterations "
+          f"(mean {row['iterations_mean']:.1f}) {row['ms_at_mean_iterations']:.2f} ms; an "
+          f"iteration moves at least "
           f"{row['iteration_bytes'] / 1e6:.1f} MB"
           + (f" ({row['bandwidth_gb_s']:.0f} GB/s)" if row["bandwidth_gb_s"] else ""), flush=True)
 

@@ -1,6 +1,7 @@
 """The benchmarks' helpers: programs compiled in parallel are the ones the timed calls run; the
 kernel profile sums a trace's kernel runs."""
 
+import dataclasses
 import functools
 import logging
 
@@ -165,6 +166,21 @@ def test_a_solve_traced_on_the_cpu_reports_no_device_kernels():
     report = bench_qp.kernel_profile(MPCSetup(), batch=4, calls=1)
     assert report["device_planes"] == [] and report["rows"] == []
     assert report["kernels_per_call"] == 0 and report["iterations_max"] >= 10
+
+
+def test_the_breakdown_prices_the_solves_own_iterations_at_the_fitted_rate():
+    from mpc_jax.mpc import MPCSetup
+    setup = MPCSetup()
+    row = bench_qp.breakdown(setup, batch=8, repeats=1)
+    solved = bench_qp.jit_solve(dataclasses.asdict(setup.solver))(bench_qp.rollout_qps(setup, 8))
+    iterations = np.asarray(solved.iterations)
+    assert row["iterations_mean"] == pytest.approx(iterations.mean())
+    assert row["iterations_median"] == np.median(iterations)
+    assert row["iterations_median"] <= row["iterations_p99"] <= row["iterations_max"]
+    per_iteration_ms = row["per_iteration_us"] / 1e3
+    for key, count in (("ms_if_all_stopped_at_median", row["iterations_median"]),
+                       ("ms_at_mean_iterations", row["iterations_mean"])):
+        assert row[key] == pytest.approx(row["setup_ms"] + count * per_iteration_ms)
 
 
 def test_the_first_pass_starts_the_planners_first_and_times_each_distinct_program(
