@@ -143,7 +143,7 @@ class Rollouts:
         rollouts, depth = config.rollouts, config.depth
         depths = node_depths(sequences)
         actions = jnp.take_along_axis(sequences, jnp.maximum(depths - 1, 0)[:, None], 1)[:, 0]
-        order = jnp.argsort(~mask, stable=True)                    # the real nodes first
+        order = admm.stable_partition(mask)                        # the real nodes first
         live = mask[order]
         solver = rollout_solver(config, self.setup)
         statistic = jnp.min if config.rollout_statistic == "min" else jnp.mean

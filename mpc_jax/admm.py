@@ -933,6 +933,17 @@ def _put(tree, index, values, batch):
                         else a, tree, values)
 
 
+def stable_partition(first: jax.Array) -> jax.Array:
+    """[B] the permutation that puts the entries where ``first`` [B] (bool) holds before the
+    others, each group in its order: ``jnp.argsort(~first, stable=True)``, by two running
+    counts and one scatter instead of XLA's comparison sort (on a 2-core CPU at 245,760
+    entries 3.3 against 45 ms, at 1,920 90 against 300 µs)."""
+    ones = first.astype(jnp.int32)
+    position = jnp.where(first, jnp.cumsum(ones) - 1, jnp.sum(ones) + jnp.cumsum(1 - ones) - 1)
+    order = jnp.arange(first.shape[0], dtype=jnp.int32)
+    return jnp.zeros_like(order).at[position].set(order, unique_indices=True)
+
+
 def _finish(problem: _Problem, loop: _Loop, settings: Settings, shared: bool, batch: int,
             first_level: bool = False) -> Solution:
     """Runs ``loop`` to the end and returns its batch-last result. Once at most
@@ -948,7 +959,7 @@ def _finish(problem: _Problem, loop: _Loop, settings: Settings, shared: bool, ba
     result = _result(problem, loop)
     if not split:
         return result
-    index = jnp.argsort(loop.status >= 0, stable=True)[:tail]      # the running ones first
+    index = stable_partition(loop.status < 0)[:tail]     # the running ones first
     sub_problem, sub_loop = _take(problem, loop, index, batch)
     return _put(result, index, _finish(sub_problem, sub_loop, settings, shared, tail), batch)
 

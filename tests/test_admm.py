@@ -255,6 +255,15 @@ def test_a_large_batch_splits_off_halves_and_returns_what_the_whole_batch_would(
     np.testing.assert_allclose(tails.x, whole.x, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("size, share", [(1, 1.0), (7, 0.0), (512, 0.5), (1920, 0.1)])
+def test_the_stable_partition_is_the_stable_sort_that_puts_the_chosen_first(size, share):
+    """``stable_partition`` against numpy's stable argsort: a permutation, the chosen entries
+    first and each group in its order (none, all and some chosen)."""
+    first = np.random.default_rng(size).random(size) < share
+    order = np.asarray(jax.jit(admm.stable_partition)(jnp.asarray(first)))
+    np.testing.assert_array_equal(order, np.argsort(~first, kind="stable"))
+
+
 @pytest.mark.parametrize("max_iter", [23, 25])
 def test_the_iteration_cap_holds_whether_or_not_it_ends_a_whole_check_interval(max_iter):
     """With tolerances no problem meets and ρ fixed, every problem runs exactly max_iter
